@@ -15,7 +15,14 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.rotations import rate_matrix, rate_matrix_dot, rate_matrix_inv, rotation_matrix, skew
+from jaxdetumble.rotations import (
+    rate_matrix,
+    rate_matrix_dot,
+    rate_matrix_inv,
+    rate_matrix_partials,
+    rotation_matrix,
+    skew,
+)
 
 STATE_DIM = 12
 CONTROL_DIM = 6
@@ -49,18 +56,49 @@ def angular_acceleration(psi, omega, tau, inertia):
     return R @ (inv3(inertia) @ (R.T @ rhs))
 
 
-@jax.jit
-def state_derivative(x, u, mass, inertia):
-    """xdot = [v, psidot, f/m, psiddot] (paper eq. 6-9).
-
-    ``psiddot = N^-1 (omegadot - Ndot psidot)``.
-    """
-    psi, v, psidot = x[PSI], x[V], x[PSIDOT]
-    f, tau = u[:3], u[3:]
+def euler_acceleration(psi, psidot, tau, inertia):
+    """psiddot = N^-1 (omegadot - Ndot psidot) (paper eq. 8-9 differentiated)."""
     omega = rate_matrix(psi) @ psidot
     omegadot = angular_acceleration(psi, omega, tau, inertia)
-    psiddot = rate_matrix_inv(psi) @ (omegadot - rate_matrix_dot(psi, psidot) @ psidot)
-    return jnp.concatenate([v, psidot, f / mass, psiddot])
+    return rate_matrix_inv(psi) @ (omegadot - rate_matrix_dot(psi, psidot) @ psidot)
+
+
+@jax.jit
+def state_derivative(x, u, mass, inertia):
+    """xdot = [v, psidot, f/m, psiddot] (paper eq. 6-9)."""
+    psi, v, psidot = x[PSI], x[V], x[PSIDOT]
+    f, tau = u[:3], u[3:]
+    return jnp.concatenate([v, psidot, f / mass, euler_acceleration(psi, psidot, tau, inertia)])
+
+
+def state_derivative_jacobian(x, u, mass, inertia):
+    """``(xdot, d xdot / d[x, u])`` (12,), (12, 18). The kinematic rows, ``f/m`` and the
+    ``psidot`` and ``tau`` columns of ``psiddot`` are written out:
+
+        d psiddot / d tau    = N^-1 I_w^-1,
+        d psiddot / d psidot = N^-1 (-I_w^-1 (omega^x I_w - (I_w omega)^x) N - d(Ndot psidot)/d psidot),
+
+    only the ``psi`` columns are differentiated (forward mode, 3 tangents)."""
+    psi, psidot, tau = x[PSI], x[PSIDOT], u[3:]
+    R, N_, N_inv = rotation_matrix(psi), rate_matrix(psi), rate_matrix_inv(psi)
+    I_w, I_w_inv = R @ inertia @ R.T, R @ inv3(inertia) @ R.T
+    omega = N_ @ psidot
+    h = I_w @ omega
+    Ndot = rate_matrix_dot(psi, psidot)
+    psiddot = N_inv @ (I_w_inv @ (tau - jnp.cross(omega, h)) - Ndot @ psidot)
+    dN_da, dN_db = rate_matrix_partials(psi)
+    dNdot_psidot = Ndot + jnp.stack([dN_da @ psidot, dN_db @ psidot, jnp.zeros_like(psidot)], axis=1)
+    d_psidot = N_inv @ (-I_w_inv @ (skew(omega) @ I_w - skew(h)) @ N_ - dNdot_psidot)
+    d_tau = N_inv @ I_w_inv
+    d_psi = jax.jacfwd(lambda p: euler_acceleration(p, psidot, tau, inertia))(psi)
+    eye, zero = jnp.eye(3, dtype=x.dtype), jnp.zeros((3, 3), x.dtype)
+    J = jnp.block([
+        [zero, zero, eye, zero, zero, zero],
+        [zero, zero, zero, eye, zero, zero],
+        [zero, zero, zero, zero, eye / mass, zero],
+        [zero, d_psi, zero, d_psidot, zero, d_tau],
+    ])
+    return jnp.concatenate([x[V], psidot, u[:3] / mass, psiddot]), J
 
 
 @jax.jit
@@ -71,6 +109,16 @@ def disturbance(x, u):
     """
     p, f, tau = x[P], u[:3], u[3:]
     return -jnp.concatenate([f, jnp.cross(p, f) + tau])
+
+
+def disturbance_jacobian(x, u):
+    """d F_dis / d[x, u] (6, 18) of eq. 12 (bilinear in p and f)."""
+    p, f = x[P], u[:3]
+    eye, zero = jnp.eye(3, dtype=x.dtype), jnp.zeros((3, 3), x.dtype)
+    return jnp.block([
+        [zero, zero, zero, zero, -eye, zero],
+        [skew(f), zero, zero, zero, -skew(p), -eye],
+    ])
 
 
 def wrench_map(r):

@@ -192,12 +192,9 @@ def stack_intervals(Z, zT):
     return jnp.concatenate([Z[:-1], Z[1:], jnp.broadcast_to(zT, (N, 1))], axis=1)
 
 
-def linearize(nlp: NLP, Z, zT):
-    """Scaled ``(r, c, Jr, Jc)`` per interval at (Z, zT), as :func:`interval_fn` would give them
-    (Jacobians with respect to ``[z_k, z_{k+1}, zT]``)."""
+def local_model(nlp: NLP, Z, zT):
+    """The scaled Gauss-Newton model at (Z, zT) (:mod:`jaxdetumble.local_model`): residuals,
+    defects and Jacobians as :func:`interval_fn` would give them."""
     W, T = nlp.unscale(Z, zT)
-    r, c, Jr, Jc = nlp.transcription.linearize(W, T, nlp.nodes, nlp.model)
-    col = jnp.concatenate([nlp.scale, nlp.scale, nlp.T_scale[None]])
-    rs = 1.0 / jnp.sqrt(nlp.cost_scale)
-    return (r * rs, c / nlp.defect_scale[None], Jr * col[None, None] * rs,
-            Jc * col[None, None] / nlp.defect_scale[None, :, None])
+    return nlp.transcription.local_model(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale,
+                                         nlp.defect_scale, nlp.cost_scale)

@@ -60,20 +60,21 @@ def rate_matrix_inv(psi):
     )
 
 
+def rate_matrix_partials(psi):
+    """(dN/dalpha, dN/dbeta); N does not depend on gamma."""
+    sa, ca = jnp.sin(psi[0]), jnp.cos(psi[0])
+    sb, cb = jnp.sin(psi[1]), jnp.cos(psi[1])
+    z = jnp.zeros_like(sa)
+    dN_da = jnp.array([[z, -ca, -sa * cb], [z, -sa, ca * cb], [z, z, z]])
+    dN_db = jnp.array([[z, z, -ca * sb], [z, z, -sa * sb], [z, z, -cb]])
+    return dN_da, dN_db
+
+
 @jax.jit
 def rate_matrix_dot(psi, psidot):
     """Ndot = d/dt N(psi(t)) = dN/dalpha * alphadot + dN/dbeta * betadot."""
-    sa, ca = jnp.sin(psi[0]), jnp.cos(psi[0])
-    sb, cb = jnp.sin(psi[1]), jnp.cos(psi[1])
-    ad, bd = psidot[0], psidot[1]
-    z = jnp.zeros_like(sa)
-    return jnp.array(
-        [
-            [z, -ca * ad, -sa * cb * ad - ca * sb * bd],
-            [z, -sa * ad, ca * cb * ad - sa * sb * bd],
-            [z, z, -cb * bd],
-        ]
-    )
+    dN_da, dN_db = rate_matrix_partials(psi)
+    return dN_da * psidot[0] + dN_db * psidot[1]
 
 
 def skew(r):

@@ -41,7 +41,8 @@ import jax.numpy as jnp
 from jax import lax
 
 from jaxdetumble import banded
-from jaxdetumble.nlp import NLP, interval_fn, linearize, scaled_residuals, stack_intervals
+from jaxdetumble.local_model import scatter_mat
+from jaxdetumble.nlp import NLP, interval_fn, local_model, scaled_residuals, stack_intervals
 from jaxdetumble.status import Status
 
 
@@ -102,56 +103,25 @@ class SolverState(NamedTuple):
     max_defect: jax.Array
 
 
-class _Derivatives(NamedTuple):
-    r: jax.Array
-    c: jax.Array
-    Jr: jax.Array  # (N, n_r, 2b + 1)
-    Jc: jax.Array  # (N, n_c, 2b + 1)
-    y: jax.Array
-
-
-def _derivatives(nlp: NLP, Z, zT) -> _Derivatives:
-    r, c, Jr, Jc = linearize(nlp, Z, zT)
-    return _Derivatives(r, c, Jr, Jc, stack_intervals(Z, zT))
-
-
-def _scatter_vec(v, b):
-    """Per-interval vectors (N, 2b + 1) -> node blocks (N + 1, b) and the T entry."""
-    g = jnp.zeros((v.shape[0] + 1, b), v.dtype)
-    g = g.at[:-1].add(v[:, :b]).at[1:].add(v[:, b:2 * b])
-    return g, jnp.sum(v[:, 2 * b])
-
-
-def _scatter_mat(H, b):
-    """Per-interval Hessians (N, 2b + 1, 2b + 1) -> block-tridiagonal D, O, border e, corner."""
-    n = H.shape[0] + 1
-    D = jnp.zeros((n, b, b), H.dtype).at[:-1].add(H[:, :b, :b]).at[1:].add(H[:, b:2 * b, b:2 * b])
-    O = H[:, :b, b:2 * b]
-    e = jnp.zeros((n, b), H.dtype).at[:-1].add(H[:, :b, 2 * b]).at[1:].add(H[:, b:2 * b, 2 * b])
-    return D, O, e, jnp.sum(H[:, 2 * b, 2 * b])
-
-
-def _gradient(nlp: NLP, d: _Derivatives, lam, rho):
+def _gradient(nlp: NLP, d, lam, rho):
     """Gradient of Phi = f + lam^T c + rho/2 |c|^2 in node blocks and T."""
-    b = nlp.transcription.block_size
-    gy = jnp.einsum("kri,kr->ki", d.Jr, d.r) + jnp.einsum("kci,kc->ki", d.Jc, lam + rho * d.c)
-    gZ, gT = _scatter_vec(gy, b)
+    gZ, gT = d.gradient(lam + rho * d.c)
     return gZ, gT + nlp.w1 * nlp.T_scale / nlp.cost_scale
 
 
-def _hessian(nlp: NLP, opts: SolverOptions, d: _Derivatives, lam, rho):
+def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho):
     """Gauss-Newton (or exact) Hessian of Phi as block-tridiagonal D, O and the T border."""
-    b = nlp.transcription.block_size
-    J = jnp.concatenate([d.Jr, jnp.sqrt(rho) * d.Jc], axis=1)
-    H = jnp.einsum("kri,krj->kij", J, J)
+    D, O, e, corner = d.normal(rho)
     if opts.hessian == "exact":
         f = interval_fn(nlp)
 
         def curvature(yk, rk, wk):
             return jax.hessian(lambda y: jnp.vdot(rk, f(y)[0]) + jnp.vdot(wk, f(y)[1]))(yk)
 
-        H = H + jax.vmap(curvature)(d.y, d.r, lam + rho * d.c)
-    return _scatter_mat(H, b)
+        H = jax.vmap(curvature)(stack_intervals(Z, zT), d.r, lam + rho * d.c)
+        D2, O2, e2, corner2 = scatter_mat(H, nlp.transcription.block_size)
+        D, O, e, corner = D + D2, O + O2, e + e2, corner + corner2
+    return D, O, e, corner
 
 
 def _merit(nlp: NLP, r, c, Z, zT, lam, rho, beta):
@@ -238,7 +208,7 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
 def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     """One iteration: outer update if the inner problem is solved, then one damped step."""
     lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
-    d = _derivatives(nlp, s.Z.z, s.T.z)
+    d = local_model(nlp, s.Z.z, s.T.z)
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
     gZ, gT = _gradient(nlp, d, s.lam, s.rho)
     kkt0 = jnp.maximum(_kkt(s.Z, gZ, lZ, uZ, 0.0), _kkt(s.T, gT, lT, uT, 0.0))
@@ -264,7 +234,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
 
     # Damped primal-dual Newton step on the barrier problem.
     gZ, gT = _gradient(nlp, d, lam, rho)
-    D, O, e, cTT = _hessian(nlp, opts, d, lam, rho)
+    D, O, e, cTT = _hessian(nlp, opts, d, s.Z.z, s.T.z, lam, rho)
     sigZ_l = jnp.where(uZ > lZ, s.Z.zl / jnp.where(uZ > lZ, s.Z.z - lZ, 1.0), 0.0)
     sigZ_u = jnp.where(uZ > lZ, s.Z.zu / jnp.where(uZ > lZ, uZ - s.Z.z, 1.0), 0.0)
     fixed = (uZ <= lZ).astype(D.dtype)

@@ -14,7 +14,7 @@ def _random_banded(n, b, seed):
     mask = np.kron(np.abs(np.arange(n)[:, None] - np.arange(n)[None]) <= 1, np.ones((b, b)))
     H = H * mask + n * b * np.eye(n * b)
     D = np.stack([H[k * b:(k + 1) * b, k * b:(k + 1) * b] for k in range(n)])
-    O = np.stack([H[k * b:(k + 1) * b, (k + 1) * b:(k + 2) * b] for k in range(n - 1)])
+    O = np.array([H[k * b:(k + 1) * b, (k + 1) * b:(k + 2) * b] for k in range(n - 1)]).reshape(n - 1, b, b)
     return H, jnp.asarray(D), jnp.asarray(O), rng
 
 
@@ -43,3 +43,13 @@ def test_indefinite_matrix_is_flagged():
     H, D, O, rng = _random_banded(5, 3, 2)
     x, ok = banded.solve(D.at[2].set(-jnp.eye(3)), O, jnp.ones((5, 3)))
     assert not bool(ok)
+
+
+def test_every_block_count():
+    """Even and odd block counts, down to one block; several right-hand sides."""
+    for n in (1, 2, 3, 4, 5, 8, 13, 51):
+        H, D, O, rng = _random_banded(n, 3, 10 + n)
+        r = rng.normal(size=(n, 3, 2))
+        x = banded.cho_solve(banded.cholesky(D, O), jnp.asarray(r))
+        np.testing.assert_allclose(np.asarray(x).reshape(n * 3, 2), np.linalg.solve(H, r.reshape(n * 3, 2)),
+                                   rtol=1e-11, atol=1e-12, err_msg=f"n={n}")

@@ -3,7 +3,8 @@
 - N, N^-1 and Ndot against finite differences of the rotation matrix R (not of N itself);
 - conservation of linear and angular momentum and of kinetic energy in torque-free tumbling;
 - the Euler-angle ODE against a quaternion / body-frame Euler-equation integration;
-- jax.jacfwd of the state derivative against central finite differences;
+- jax.jacfwd of the state derivative against central finite differences, and the hand-structured
+  Jacobians the trapezoidal Gauss-Newton model uses against those finite differences too;
 - the disturbance (paper eq. 12) against its definition and against eq. 10.
 """
 
@@ -16,7 +17,9 @@ from jaxdetumble.dynamics import (
     angular_momentum,
     disturbance,
     disturbance_from_arms,
+    disturbance_jacobian,
     state_derivative,
+    state_derivative_jacobian,
     wrench_map,
 )
 from jaxdetumble.rotations import rate_matrix, rate_matrix_dot, rate_matrix_inv, rotation_matrix, skew
@@ -228,6 +231,21 @@ def test_jacobians_against_finite_differences(inertia, seed):
         J_fd = central_jacobian(f, args[i].reshape(-1))
         scale = np.max(np.abs(J))
         np.testing.assert_allclose(J, J_fd, rtol=1e-6, atol=1e-6 * scale, err_msg=f"mismatch: {name}")
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_structured_jacobians_against_finite_differences(inertia, seed):
+    rng = np.random.default_rng(10 + seed)
+    x = jnp.concatenate([rng.normal(size=3), random_euler(rng), 0.2 * rng.normal(size=3),
+                         0.3 * rng.normal(size=3)])
+    u = jnp.asarray(rng.normal(size=6))
+    xdot, J = jax.jit(state_derivative_jacobian)(x, u, MASS, inertia)
+    np.testing.assert_allclose(xdot, state_derivative(x, u, MASS, inertia), rtol=1e-14, atol=1e-14)
+    w = jnp.concatenate([x, u])
+    J_fd = central_jacobian(lambda w: state_derivative(w[:12], w[12:], MASS, inertia), w)
+    np.testing.assert_allclose(J, J_fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(J)))
+    JD_fd = central_jacobian(lambda w: disturbance(w[:12], w[12:]), w)
+    np.testing.assert_allclose(disturbance_jacobian(x, u), JD_fd, rtol=1e-7, atol=1e-7)
 
 
 def test_gyroscopic_term(inertia):

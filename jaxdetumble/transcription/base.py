@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdetumble.dynamics import CONTROL_DIM, STATE_DIM, disturbance, state_derivative
+from jaxdetumble.local_model import IntervalModel
 
 NODE_DIM = STATE_DIM + CONTROL_DIM  # [x (12), u (6)]
 
@@ -60,6 +61,17 @@ class Transcription:
         y = jnp.concatenate([W[:-1], W[1:], jnp.broadcast_to(T, (nodes, 1))], axis=1)
         (r, c), (Jr, Jc) = jax.vmap(lambda yk: (f(yk), jax.jacfwd(f)(yk)))(y)
         return r, c, Jr, Jc
+
+    def local_model(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale,
+                    cost_scale):
+        """The Gauss-Newton model (:mod:`jaxdetumble.local_model`) in scaled units: variables
+        ``W / scale`` and ``T / T_scale``, defects divided by ``defect_scale`` (n_c,), residuals
+        by ``sqrt(cost_scale)``. This default scales :meth:`linearize`."""
+        r, c, Jr, Jc = self.linearize(W, T, nodes, model)
+        col = jnp.concatenate([scale, scale, T_scale[None]])[None, None]
+        rs = 1.0 / jnp.sqrt(cost_scale)
+        return IntervalModel(r * rs, c / defect_scale[None], Jr * col * rs,
+                             Jc * col / defect_scale[None, :, None])
 
     def states(self, W):
         return W[:, :STATE_DIM]

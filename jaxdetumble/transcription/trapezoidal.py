@@ -12,7 +12,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.dynamics import STATE_DIM
+from jaxdetumble.dynamics import STATE_DIM, disturbance, disturbance_jacobian, state_derivative_jacobian
+from jaxdetumble.local_model import NodeModel
 from jaxdetumble.transcription.base import NODE_DIM, Model, Transcription, dis, xdot
 
 
@@ -42,23 +43,21 @@ class Trapezoidal(Transcription):
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([Fd[:-1], Fd[1:]], axis=1)
         return r, c
 
-    def linearize(self, W, T, nodes: int, model: Model):
-        """Node-wise derivatives: each node's dynamics and disturbance are differentiated once
-        (not once per neighbouring interval), then assembled into the interval Jacobians."""
+    def local_model(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale,
+                    cost_scale):
+        """Node-wise: each node's dynamics and disturbance are differentiated once (the
+        interval Jacobians are never formed; :class:`~jaxdetumble.local_model.NodeModel`)."""
         h = T / nodes
-
-        node = lambda w: _node(model, w)
-        (F, Fd), (JF, JD) = jax.vmap(lambda w: (node(w), jax.jacfwd(node)(w)))(W)
-        X = W[:, :STATE_DIM]
-        c = X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])
+        X, U = W[:, :STATE_DIM], W[:, STATE_DIM:NODE_DIM]
+        F, JF = jax.vmap(lambda x, u: state_derivative_jacobian(x, u, model.mass, model.inertia))(X, U)
+        Fd, JD = jax.vmap(disturbance)(X, U), jax.vmap(disturbance_jacobian)(X, U)
+        col, row = scale[None, None], 1.0 / defect_scale[None, :, None]
         E = jnp.eye(STATE_DIM, NODE_DIM, dtype=W.dtype)[None]
-        Jc = jnp.concatenate(
-            [-E - 0.5 * h * JF[:-1], E - 0.5 * h * JF[1:],
-             (-0.5 / nodes * (F[:-1] + F[1:]))[..., None]], axis=2)
-        sq = jnp.sqrt(model.w2 * h)
-        r = sq * jnp.concatenate([Fd[:-1], Fd[1:]], axis=1)
-        zero = jnp.zeros_like(JD[:-1])
-        Jr = jnp.concatenate(
-            [sq * jnp.concatenate([JD[:-1], zero], axis=1),
-             sq * jnp.concatenate([zero, JD[1:]], axis=1), (0.5 / T * r)[..., None]], axis=2)
-        return r, c, Jr, Jc
+        k = jnp.sqrt(model.w2 * h / cost_scale)
+        rd = k * Fd
+        return NodeModel(
+            rd=rd, Jd=k * JD * col, rT=(0.5 * T_scale / T) * rd,
+            mult=jnp.full(nodes + 1, 2.0, W.dtype).at[0].set(1.0).at[-1].set(1.0),
+            c=(X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])) / defect_scale[None],
+            A=(-E - 0.5 * h * JF[:-1]) * col * row, B=(E - 0.5 * h * JF[1:]) * col * row,
+            t=(-0.5 / nodes) * (F[:-1] + F[1:]) * T_scale / defect_scale[None])

@@ -1,0 +1,110 @@
+"""The Gauss-Newton model of the scaled NLP at one point, in the solver's block layout.
+
+Objective ``0.5 |r|^2`` (plus ``w1 T``, which the solver adds) and defects ``c`` (see
+:mod:`jaxdetumble.nlp`). A model gives what one solver step needs:
+
+- ``gradient(w) = J_r^T r + J_c^T w``: the gradient of the augmented Lagrangian for
+  ``w = lam + rho c``, as node blocks (N + 1, b) and the T entry;
+- ``normal(rho) = J_r^T J_r + rho J_c^T J_c``: the Gauss-Newton matrix, block tridiagonal
+  ``(D, O)`` with the T border ``e`` and corner (:mod:`jaxdetumble.banded`).
+
+Two forms with the same results:
+
+- :class:`IntervalModel`, for any transcription: the dense Jacobians of every interval with
+  respect to ``[z_k, z_{k+1}, zT]``, multiplied out and scattered onto the nodes;
+- :class:`NodeModel`, for trapezoidal collocation (SCENARIO.md's defects
+  ``c_k = x_{k+1} - x_k - h/2 (f_k + f_{k+1})``, residuals ``sqrt(w2 h) F_dis`` at each node of
+  the interval): the Jacobians of ``f`` and ``F_dis`` once per node, so the products are
+  ``A_k^T A_k``, ``A_k^T B_k``, ``B_k^T B_k`` of the 12 x b defect blocks and one 6 x b residual
+  block per node, never the zero blocks of the interval form.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+
+def scatter_vec(v, b):
+    """Per-interval vectors (N, 2b + 1) -> node blocks (N + 1, b) and the T entry."""
+    g = jnp.zeros((v.shape[0] + 1, b), v.dtype)
+    g = g.at[:-1].add(v[:, :b]).at[1:].add(v[:, b:2 * b])
+    return g, jnp.sum(v[:, 2 * b])
+
+
+def scatter_mat(H, b):
+    """Per-interval matrices (N, 2b + 1, 2b + 1) -> block-tridiagonal D, O, border e, corner."""
+    n = H.shape[0] + 1
+    D = jnp.zeros((n, b, b), H.dtype).at[:-1].add(H[:, :b, :b]).at[1:].add(H[:, b:2 * b, b:2 * b])
+    O = H[:, :b, b:2 * b]
+    e = jnp.zeros((n, b), H.dtype).at[:-1].add(H[:, :b, 2 * b]).at[1:].add(H[:, b:2 * b, 2 * b])
+    return D, O, e, jnp.sum(H[:, 2 * b, 2 * b])
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class IntervalModel:
+    """Residuals ``r`` (N, n_r), defects ``c`` (N, n_c) and their Jacobians (N, n, 2b + 1)."""
+
+    r: jax.Array
+    c: jax.Array
+    Jr: jax.Array
+    Jc: jax.Array
+
+    def gradient(self, w):
+        b = (self.Jr.shape[-1] - 1) // 2
+        gy = jnp.einsum("kri,kr->ki", self.Jr, self.r) + jnp.einsum("kci,kc->ki", self.Jc, w)
+        return scatter_vec(gy, b)
+
+    def normal(self, rho):
+        b = (self.Jr.shape[-1] - 1) // 2
+        J = jnp.concatenate([self.Jr, jnp.sqrt(rho) * self.Jc], axis=1)
+        return scatter_mat(jnp.einsum("kri,krj->kij", J, J), b)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class NodeModel:
+    """Trapezoidal collocation's model from per-node pieces (scaled units):
+
+    - ``rd`` (N + 1, m), ``Jd`` (N + 1, m, b), ``rT`` (N + 1, m): each node's cost residual, its
+      Jacobian in ``z_k`` and its derivative in ``zT``; ``mult`` (N + 1,): how many intervals
+      hold the node's residual (1 at the ends, 2 inside);
+    - ``c`` (N, n_c), ``A``, ``B`` (N, n_c, b), ``t`` (N, n_c): defects and their Jacobians in
+      ``z_k``, ``z_{k+1}`` and ``zT``.
+    """
+
+    rd: jax.Array
+    Jd: jax.Array
+    rT: jax.Array
+    mult: jax.Array
+    c: jax.Array
+    A: jax.Array
+    B: jax.Array
+    t: jax.Array
+
+    @property
+    def r(self):
+        """The interval form ``[rd_k, rd_{k+1}]`` (N, 2m)."""
+        return jnp.concatenate([self.rd[:-1], self.rd[1:]], axis=1)
+
+    def gradient(self, w):
+        m = self.mult[:, None]
+        gZ = m * jnp.einsum("kri,kr->ki", self.Jd, self.rd)
+        gZ = gZ.at[:-1].add(jnp.einsum("kci,kc->ki", self.A, w))
+        gZ = gZ.at[1:].add(jnp.einsum("kci,kc->ki", self.B, w))
+        return gZ, jnp.sum(self.mult * jnp.sum(self.rT * self.rd, axis=1)) + jnp.vdot(self.t, w)
+
+    def normal(self, rho):
+        m = self.mult[:, None]
+        D = m[..., None] * jnp.einsum("kri,krj->kij", self.Jd, self.Jd)
+        D = D.at[:-1].add(rho * jnp.einsum("kci,kcj->kij", self.A, self.A))
+        D = D.at[1:].add(rho * jnp.einsum("kci,kcj->kij", self.B, self.B))
+        O = rho * jnp.einsum("kci,kcj->kij", self.A, self.B)
+        e = m * jnp.einsum("kri,kr->ki", self.Jd, self.rT)
+        e = e.at[:-1].add(rho * jnp.einsum("kci,kc->ki", self.A, self.t))
+        e = e.at[1:].add(rho * jnp.einsum("kci,kc->ki", self.B, self.t))
+        corner = jnp.sum(self.mult * jnp.sum(self.rT**2, axis=1)) + rho * jnp.sum(self.t**2)
+        return D, O, e, corner

@@ -1,0 +1,46 @@
+"""The trapezoidal node-wise Gauss-Newton model against the generic interval form.
+
+The generic form differentiates the interval function (``Transcription.interval``, the
+defects and residuals exactly as SCENARIO.md writes them) by forward mode and multiplies the
+dense interval Jacobians out; the node-wise form builds the same gradient and normal matrix
+from per-node pieces. Both must agree at arbitrary (not only feasible) points, fixed and free T.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdetumble as jd
+from jaxdetumble import nlp as _nlp
+from jaxdetumble.transcription.base import Transcription
+
+N = 6
+
+
+def _models(scenario, seed):
+    problem = _nlp.build_nlp(scenario, "trapezoidal", N)
+    Z, zT = _nlp.initial_guess(problem, scenario)
+    rng = np.random.default_rng(seed)
+    Z = Z + 0.3 * rng.normal(size=Z.shape)
+    zT = zT * 0.9
+    W, T = problem.unscale(Z, zT)
+    args = (W, T, N, problem.model, problem.scale, problem.T_scale, problem.defect_scale,
+            problem.cost_scale)
+    generic = Transcription.local_model(problem.transcription, *args)
+    return problem.transcription.local_model(*args), generic
+
+
+@pytest.mark.parametrize("name", ["paper", "time-weighted"])
+def test_node_model_equals_interval_model(name):
+    scenario = jd.load_scenario(name).replace(
+        inertia=jnp.array([[60.0, 4.0, -2.0], [4.0, 45.0, 3.0], [-2.0, 3.0, 70.0]]))
+    node, interval = _models(scenario, 0)
+    assert type(node).__name__ == "NodeModel"
+    np.testing.assert_allclose(node.r, interval.r, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(node.c, interval.c, rtol=1e-12, atol=1e-14)
+    w = jnp.asarray(np.random.default_rng(1).normal(size=interval.c.shape))
+    for a, b in zip(node.gradient(w), interval.gradient(w)):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.max(np.abs(b)))
+    for a, b in zip(node.normal(3e4), interval.normal(3e4)):
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-10 * np.max(np.abs(b)))
