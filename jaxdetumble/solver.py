@@ -60,7 +60,11 @@ class SolverOptions:
     feasibility_decrease: float = 0.1
     beta0: float = 1e-3  # initial barrier parameter
     beta_min: float = 1e-11
-    inner_tol_factor: float = 10.0  # inner problem solved when its KKT error <= this * beta
+    # Inner problem solved when its KKT error <= this * beta. Large: while beta is large the
+    # multipliers and beta are updated at (almost) every step, and only the last subproblems,
+    # at beta_min, are solved tightly (paper scenario 15 steps instead of 24; Monte-Carlo mean 26
+    # instead of 40, 1998/2000 converged instead of 1997; benchmarks/RESULTS.md).
+    inner_tol_factor: float = 1e5
     mu0: float = 1e-8
     mu_min: float = 1e-12
     line_search_steps: int = 4
