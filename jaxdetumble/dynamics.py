@@ -42,7 +42,12 @@ def inv3(A):
 
 def angular_acceleration(psi, omega, tau, inertia):
     """omegadot = I_w^-1 (tau - omega x (I_w omega)) (Euler's equation, inertial frame)."""
-    R = rotation_matrix(psi)
+    return euler_equation(rotation_matrix(psi), omega, tau, inertia)
+
+
+def euler_equation(R, omega, tau, inertia):
+    """:func:`angular_acceleration` for the attitude matrix ``R`` (body -> inertial), whatever
+    parametrises it (Euler angles here, a quaternion in :mod:`jaxdetumble.quaternion_dynamics`)."""
     I_w = R @ inertia @ R.T
     rhs = tau - jnp.cross(omega, I_w @ omega)
     # I_w^-1 = R I_b^-1 R^T (closed-form 3x3 inverse: cheap under vmap, differentiable).

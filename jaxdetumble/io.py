@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxdetumble.scenario import SCENARIO_FIELDS
+from jaxdetumble.scenario import OPTIONAL_FIELDS, SCENARIO_FIELDS
 
 
 def summary(solution) -> dict:
@@ -16,6 +16,7 @@ def summary(solution) -> dict:
     return {
         "scenario": getattr(solution.scenario, "name", "custom"),
         "method": solution.method,
+        "attitude": solution.attitude,
         "nodes": int(np.asarray(solution.t).shape[0] - 1),
         "status": solution.status_enum.name.lower(),
         "message": solution.message,
@@ -37,8 +38,9 @@ def save_solution(solution, directory, extra_arrays: dict | None = None, stem="s
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(getattr(solution, k)) for k in
-              ("t", "T", "states", "controls", "disturbance", "cost", "status", "multipliers")}
-    for k in SCENARIO_FIELDS:
+              ("t", "T", "states", "controls", "disturbance", "cost", "status", "multipliers",
+               "quaternions", "angular_velocity")}
+    for k in SCENARIO_FIELDS + OPTIONAL_FIELDS:
         v = getattr(solution.scenario, k)
         if v is not None:
             arrays[f"scenario_{k}"] = np.asarray(v)

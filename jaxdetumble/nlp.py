@@ -1,11 +1,13 @@
 """The transcribed NLP of one scenario: variable layout, bounds, scaling, residuals, Jacobians.
 
 Decision variables (paper eq. 13, transcribed):
-- ``W`` (N + 1, b): node blocks, ``b = transcription.block_size``; each starts with ``[x_k, u_k]``.
+- ``W`` (N + 1, b): node blocks, ``b = transcription.block_size``; each starts with ``[x_k, u_k]``,
+  the state in the transcription's attitude form (:mod:`jaxdetumble.attitude`).
 - ``T``: the detumbling time, a variable in ``T_bounds`` when the scenario's ``T`` is None.
 
 Boundary conditions are bounds with ``lower == upper``: ``x_0 = x(t0)`` and ``v(T) = 0``,
-``psidot(T) = 0``. Every other constraint is a defect ``c_k(w_k, w_{k+1}, T) = 0``.
+``psidot(T) = 0`` (``omega(T) = 0`` in the quaternion form): the last six state entries.
+Every other constraint is a defect ``c_k(w_k, w_{k+1}, T) = 0``.
 
 The solver works on scaled variables ``z = w / s``, defects divided by their state's scale, with ``s`` half the width of each box bound
 (so every box is about [-1, 1]) and on the objective divided by ``cost_scale`` (the cost of the
@@ -20,8 +22,8 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.dynamics import CONTROL_DIM, P, PSI, PSIDOT, STATE_DIM, V, world_inertia
-from jaxdetumble.rotations import rate_matrix, rate_matrix_dot
+from jaxdetumble import quaternions
+from jaxdetumble.dynamics import PSIDOT, V, world_inertia
 from jaxdetumble.transcription import Model, Transcription, get_transcription
 
 
@@ -43,30 +45,35 @@ class NLP:
     T_scale: jax.Array
     cost_scale: jax.Array
     defect_scale: jax.Array  # (n_c,) state scale per defect row
-    x0: jax.Array  # (12,)
+    x0: jax.Array  # (state_dim,) in the attitude form
 
     def unscale(self, Z, zT):
         return Z * self.scale[None], zT * self.T_scale
 
 
-def _box(scenario):
-    lo = jnp.concatenate([scenario.x_lower, scenario.u_lower])
-    hi = jnp.concatenate([scenario.x_upper, scenario.u_upper])
+def _box(scenario, form=None):
+    """The box on ``[x, u]``: the scenario's (Euler-angle layout), or the one of ``form``."""
+    x_lo, x_hi = (scenario.x_lower, scenario.x_upper) if form is None else form.state_box(scenario)
+    lo = jnp.concatenate([x_lo, scenario.u_lower])
+    hi = jnp.concatenate([x_hi, scenario.u_upper])
     return lo, hi
 
 
-def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50) -> NLP:
-    """Transcribe ``scenario`` with ``method`` on ``nodes`` uniform intervals."""
+def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50, attitude: str = "euler") -> NLP:
+    """Transcribe ``scenario`` with ``method`` on ``nodes`` uniform intervals, the attitude in
+    the form named ``attitude`` (a ``method`` given as a Transcription brings its own form)."""
     if not isinstance(nodes, int) or isinstance(nodes, bool) or nodes < 2:
         raise ValueError(f"nodes={nodes!r} must be an integer >= 2 (the number of intervals)")
-    tr = get_transcription(method) if isinstance(method, str) else method
-    box_lo, box_hi = _box(scenario)
-    _check_final_condition(box_lo, box_hi)
-    x0 = scenario.x0
+    tr = get_transcription(method, attitude) if isinstance(method, str) else method
+    form, n_x = tr.form, tr.state_dim
+    _check_final_condition(*_box(scenario))
+    form.check(scenario)
+    box_lo, box_hi = _box(scenario, form)
+    x0 = form.initial_state(scenario)
     lo = jnp.broadcast_to(box_lo, (nodes + 1, box_lo.size))
     hi = jnp.broadcast_to(box_hi, (nodes + 1, box_hi.size))
-    lo, hi = lo.at[0, :STATE_DIM].set(x0), hi.at[0, :STATE_DIM].set(x0)
-    final = jnp.r_[V.start:V.stop, PSIDOT.start:PSIDOT.stop]
+    lo, hi = lo.at[0, :n_x].set(x0), hi.at[0, :n_x].set(x0)
+    final = jnp.arange(n_x - 6, n_x)  # [v, psidot] or [v, omega]
     lo, hi = lo.at[-1, final].set(0.0), hi.at[-1, final].set(0.0)
     lo, hi = tr.node_bounds(box_lo, box_hi, lo, hi)
     width = 0.5 * (box_hi - box_lo)
@@ -77,9 +84,10 @@ def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50) -> NLP:
     else:
         T_lo = T_hi = jnp.asarray(scenario.T, jnp.float64)
     T_scale = jnp.maximum(0.5 * (T_hi - T_lo), 0.5 * T_hi)
-    model = Model(jnp.asarray(scenario.mass), jnp.asarray(scenario.inertia), jnp.asarray(scenario.w2))
+    model = Model(jnp.asarray(scenario.mass), jnp.asarray(scenario.inertia), jnp.asarray(scenario.w2),
+                  quaternions.from_euler(jnp.asarray(scenario.psi0)))
     n_c = jax.eval_shape(lambda w: tr.interval(w, w, 1.0, model)[1], lo[0]).shape[0]
-    defect_scale = jnp.tile(scale[:STATE_DIM], n_c // STATE_DIM)
+    defect_scale = jnp.tile(scale[:n_x], n_c // n_x)
     # Fixed variables (lower == upper) must stay exactly fixed after scaling, whatever XLA fuses.
     lo_s = lo / scale[None]
     hi_s = jnp.where(hi == lo, lo_s, hi / scale[None])
@@ -105,35 +113,15 @@ def _check_final_condition(box_lo, box_hi):
 
 def initial_guess(nlp: NLP, scenario):
     """Scaled ``(Z, zT)``: every velocity decays linearly to zero, early enough to respect the
-    position and attitude bounds; controls by inverse dynamics; all clipped to the bounds."""
+    position and attitude bounds; controls by inverse dynamics; all clipped to the bounds
+    (the kinematics per attitude form: :meth:`jaxdetumble.attitude.EulerAttitude.guess`)."""
     T = _guess_time(nlp, scenario)
     N = nlp.nodes
     t = jnp.linspace(0.0, 1.0, N + 1) * T
-    x0 = nlp.x0
-    box_lo, box_hi = _box(scenario)
-    q0 = jnp.concatenate([x0[P], x0[PSI]])
-    qd0 = jnp.concatenate([x0[V], x0[PSIDOT]])
-    room = jnp.where(qd0 > 0, box_hi[:6] - q0, q0 - box_lo[:6])
-    # Stop time per degree of freedom: the distance covered, qd0 * Ts / 2, stays in 90% of the room.
-    Ts = jnp.clip(1.8 * room / jnp.maximum(jnp.abs(qd0), 1e-12), 1e-3 * T, T)[None]
-    frac = jnp.clip(1.0 - t[:, None] / Ts, 0.0, 1.0)
-    qd = qd0[None] * frac
-    q = q0[None] + qd0[None] * (Ts - Ts * frac**2) / 2.0
-    qdd = jnp.where(frac > 0, -qd0[None] / Ts, 0.0)
-    X = jnp.concatenate([q[:, :3], q[:, 3:], qd[:, :3], qd[:, 3:]], 1)
-    X = jnp.clip(X, box_lo[None, :STATE_DIM], box_hi[None, :STATE_DIM]).at[0].set(x0)
-
-    def wrench(x, acc):
-        m, I_b = nlp.model.mass, nlp.model.inertia
-        psi, psidot = x[PSI], x[PSIDOT]
-        N_ = rate_matrix(psi)
-        omega = N_ @ psidot
-        omegadot = rate_matrix_dot(psi, psidot) @ psidot + N_ @ acc[3:]
-        I_w = world_inertia(psi, I_b)
-        return jnp.concatenate([m * acc[:3], I_w @ omegadot + jnp.cross(omega, I_w @ omega)])
-
-    U = jax.vmap(wrench)(X, qdd)
-    U = jnp.clip(U, box_lo[None, STATE_DIM:], box_hi[None, STATE_DIM:])
+    form, n_x = nlp.transcription.form, nlp.transcription.state_dim
+    box_lo, box_hi = _box(scenario, form)
+    X, U = form.guess(nlp.x0, box_lo, box_hi, t, T, nlp.model)
+    U = jnp.clip(U, box_lo[None, n_x:], box_hi[None, n_x:])
     W = nlp.transcription.from_nodes(X, U, T / N, nlp.model)
     Z = jnp.clip(W / nlp.scale[None], nlp.lower, nlp.upper)
     return Z, jnp.clip(T / nlp.T_scale, nlp.T_lower, nlp.T_upper)
@@ -145,10 +133,10 @@ def _guess_time(nlp: NLP, scenario):
     T_hi = nlp.T_upper * nlp.T_scale
     if not nlp.free_time:
         return T_hi
-    x0, m = nlp.x0, nlp.model.mass
-    omega0 = rate_matrix(x0[PSI]) @ x0[PSIDOT]
-    lin = m * x0[V]
-    ang = jnp.cross(x0[P], lin) + world_inertia(x0[PSI], nlp.model.inertia) @ omega0
+    m = nlp.model.mass
+    omega0 = nlp.transcription.form.angular_velocity(nlp.x0, nlp.model)
+    lin = m * scenario.v0
+    ang = jnp.cross(scenario.p0, lin) + world_inertia(scenario.psi0, nlp.model.inertia) @ omega0
     a2 = jnp.sum(lin**2) + jnp.sum(ang**2)
     T_star = jnp.sqrt(nlp.model.w2 * a2 / jnp.maximum(nlp.w1, 1e-300))
     T_lo = nlp.T_lower * nlp.T_scale

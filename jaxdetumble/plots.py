@@ -8,12 +8,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxdetumble.rotations import rate_matrix  # noqa: E402
-
 
 def _title(solution, what):
     sc = solution.scenario
-    return f"{what} ({getattr(sc, 'name', 'scenario')}, {solution.method}, T = {float(solution.T):.2f} s)"
+    form = "" if solution.attitude == "euler" else f", {solution.attitude}"
+    return f"{what} ({getattr(sc, 'name', 'scenario')}, {solution.method}{form}, T = {float(solution.T):.2f} s)"
 
 
 def _two_panels(solution, top, bottom, top_labels, bottom_labels, ylabels, what, path):
@@ -37,7 +36,7 @@ def _two_panels(solution, top, bottom, top_labels, bottom_labels, ylabels, what,
 def plot_target_velocity(solution, path=None):
     """Paper Fig. 3: the target's linear velocity and angular velocity (inertial) against time."""
     X = np.asarray(solution.states)
-    omega = np.stack([np.asarray(rate_matrix(x[3:6]) @ x[9:12]) for x in X])
+    omega = np.asarray(solution.angular_velocity)  # singularity-free in either attitude form
     return _two_panels(solution, X[:, 6:9], omega, [f"$v_{c}$" for c in "xyz"],
                        [rf"$\omega_{c}$" for c in "xyz"],
                        ("linear velocity (m/s)", "angular velocity (rad/s)"), "Target velocity", path)

@@ -12,6 +12,7 @@ from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.solve import check_solve_args, _solve
 from jaxdetumble.solver import SolverOptions
+from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.transcription import METHODS
 
 
@@ -19,16 +20,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default="paper", help="paper | time-weighted | FILE.toml")
     p.add_argument("--method", default="trapezoidal", choices=sorted(METHODS))
     p.add_argument("--nodes", type=int, default=50, help="number of intervals N (N + 1 nodes)")
+    p.add_argument("--attitude", default="euler", choices=sorted(ATTITUDES),
+                   help="attitude form: euler (the paper's) or quaternion (singularity-free)")
     p.add_argument("--out", default="out", help="output directory")
     p.add_argument("--no-robot", action="store_true", help="skip the arm motion and Fig. 2")
 
 
-def timed_solve(scenario, method="trapezoidal", nodes=50, options=None):
+def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude="euler"):
     """Solve with compile time measured apart: returns (solution, compile_s, solve_s)."""
     options = options or SolverOptions()
-    check_solve_args(scenario, method, nodes)
+    check_solve_args(scenario, method, nodes, attitude)
     t0 = time.perf_counter()
-    compiled = _solve.lower(scenario, method, nodes, options).compile()
+    compiled = _solve.lower(scenario, method, nodes, options, attitude).compile()
     t1 = time.perf_counter()
     solution = jax.block_until_ready(compiled(scenario))
     t2 = time.perf_counter()
@@ -39,11 +42,11 @@ def run(args) -> int:
     if args.nodes < 2:
         raise ValueError(f"--nodes={args.nodes} must be at least 2")
     scenario = load_scenario(args.scenario)
-    solution, t_compile, t_solve = timed_solve(scenario, args.method, args.nodes)
+    solution, t_compile, t_solve = timed_solve(scenario, args.method, args.nodes, attitude=args.attitude)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     s = summary(solution)
-    print(f"scenario {s['scenario']}  method {s['method']}  nodes {s['nodes']}")
+    print(f"scenario {s['scenario']}  method {s['method']}  attitude {s['attitude']}  nodes {s['nodes']}")
     print(f"status   {s['message']}")
     print(f"cost     {s['cost']:.9g}    T {s['T']:.4f} s")
     print(f"peak base force {s['peak_base_force_N']:.4g} N   peak base torque {s['peak_base_torque_Nm']:.4g} N m")

@@ -12,26 +12,37 @@ Conventions (SI units throughout; the inertial frame is the base frame at t0, se
 
 Fields of :class:`Scenario` (float64 arrays, shapes as listed; ``name`` is static):
 
-==========  =======  ======================================================================
-field       shape    meaning
-==========  =======  ======================================================================
-mass        ()       target mass (kg)
-inertia     (3, 3)   body inertia about the CoM, body axes (kg m^2), symmetric positive definite
-p0          (3,)     initial CoM position (m)
-psi0        (3,)     initial z-y-x Euler angles (rad)
-v0          (3,)     initial CoM velocity (m/s)
-omega0      (3,)     initial angular velocity, inertial frame (rad/s)
-T           () / -   fixed detumbling time (s), or None when the time is free
-T_bounds    (2,)     [lo, hi] range of a free T (s)
-w1, w2      ()       objective weights (paper eq. 13)
-x_lower     (12,)    absolute lower state bounds, state order above
-x_upper     (12,)    absolute upper state bounds
-u_lower     (6,)     lower wrench bounds [f, tau]
-u_upper     (6,)     upper wrench bounds
-==========  =======  ======================================================================
+==================  =======  ========================================================================
+field               shape    meaning
+==================  =======  ========================================================================
+mass                ()       target mass (kg)
+inertia             (3, 3)   body inertia about the CoM, body axes (kg m^2), symmetric positive definite
+p0                  (3,)     initial CoM position (m)
+psi0                (3,)     initial z-y-x Euler angles (rad)
+v0                  (3,)     initial CoM velocity (m/s)
+omega0              (3,)     initial angular velocity, inertial frame (rad/s)
+T                   () / -   fixed detumbling time (s), or None when the time is free
+T_bounds            (2,)     [lo, hi] range of a free T (s)
+w1, w2              ()       objective weights (paper eq. 13)
+x_lower             (12,)    absolute lower state bounds, state order above
+x_upper             (12,)    absolute upper state bounds
+u_lower             (6,)     lower wrench bounds [f, tau]
+u_upper             (6,)     upper wrench bounds
+max_rotation_angle  () / -   optional: bound (rad, in (0, pi)) on the angle of the rotation from
+                             the initial attitude (attitude="quaternion"); None (default): no bound
+==================  =======  ========================================================================
 
-Pytree: every numeric field is a leaf, ``name`` is static; ``T = None`` has no leaf, so fixed and
-free time are different tree structures. Values are checked when a scenario is built
+Attitude forms (``solve(..., attitude=...)``, :mod:`jaxdetumble.attitude`): with ``"euler"`` (the
+default, the paper's) the bounds are exactly as listed and ``max_rotation_angle`` must be None (a
+rotation-angle bound is not a box on Euler angles, so it is refused). With ``"quaternion"`` the
+Euler-angle box ``x_lower[3:6]``, ``x_upper[3:6]`` is ignored (it is still validated here) and
+``max_rotation_angle`` bounds the attitude; ``x_lower[9:12]``, ``x_upper[9:12]`` bound the
+components of the inertial angular velocity omega instead of psidot (so ``solve`` checks that
+``omega0`` lies in them; the checks here still validate ``psidot0`` and ``psi0``, whatever the form).
+
+Pytree: every numeric field is a leaf, ``name`` is static; ``T = None`` and
+``max_rotation_angle = None`` have no leaf, so fixed and free time (and a scenario with or
+without a rotation-angle bound) are different tree structures. Values are checked when a scenario is built
 (``Scenario(...)``, :meth:`Scenario.replace`, :func:`load_scenario`); a check is skipped for any
 traced value. Flattening/unflattening (jit, vmap, grad, tree.map) never converts or checks, so
 batches with a leading axis (``jax.tree.map(lambda *a: jnp.stack(a), s1, s2)``) and cotangent
@@ -72,10 +83,13 @@ _SHAPES = {
     "x_upper": (12,),
     "u_lower": (6,),
     "u_upper": (6,),
+    "max_rotation_angle": (),
 }
-SCENARIO_FIELDS = tuple(_SHAPES)  # the array fields, in field order
+OPTIONAL_FIELDS = ("max_rotation_angle",)  # array fields that may be left out (None)
+SCENARIO_FIELDS = tuple(f for f in _SHAPES if f not in OPTIONAL_FIELDS)  # the required array fields
 SCENARIO_NAMES = ("paper", "time-weighted")  # the packaged scenarios
-_ALL_FIELDS = SCENARIO_FIELDS + ("name",)
+_ARRAY_FIELDS = SCENARIO_FIELDS + OPTIONAL_FIELDS
+_ALL_FIELDS = _ARRAY_FIELDS + ("name",)
 _TOML_KEYS = _ALL_FIELDS + ("base", "description")
 _BETA = 4  # index of beta (the Euler singularity's angle) in the state
 _REL_TOL = 1e-9  # inertia symmetry and triangle-inequality tolerance
@@ -99,12 +113,13 @@ class Scenario:
     x_upper: jax.Array
     u_lower: jax.Array
     u_upper: jax.Array
+    max_rotation_angle: jax.Array | None = None
     name: str = "custom"
 
     def __post_init__(self):
-        for field in SCENARIO_FIELDS:
+        for field in _ARRAY_FIELDS:
             value = getattr(self, field)
-            if not (field == "T" and value is None):
+            if not (field in ("T",) + OPTIONAL_FIELDS and value is None):
                 object.__setattr__(self, field, _as_float64(field, value))
         if not isinstance(self.name, str):
             raise ValueError(f"name must be a str, got name={self.name!r}")
@@ -132,17 +147,17 @@ class Scenario:
 # Custom (un)flatten: rebuilding from leaves must not convert or validate (tracers, batches,
 # cotangents, jax's placeholder objects), so it bypasses __init__.
 def _flatten_with_keys(s):
-    children = tuple((jax.tree_util.GetAttrKey(f), getattr(s, f)) for f in SCENARIO_FIELDS)
+    children = tuple((jax.tree_util.GetAttrKey(f), getattr(s, f)) for f in _ARRAY_FIELDS)
     return children, s.name
 
 
 def _flatten(s):
-    return tuple(getattr(s, f) for f in SCENARIO_FIELDS), s.name
+    return tuple(getattr(s, f) for f in _ARRAY_FIELDS), s.name
 
 
 def _unflatten(name, children):
     s = object.__new__(Scenario)
-    for field, value in zip(SCENARIO_FIELDS, children, strict=True):
+    for field, value in zip(_ARRAY_FIELDS, children, strict=True):
         object.__setattr__(s, field, value)
     object.__setattr__(s, "name", name)
     return s
@@ -238,6 +253,11 @@ def _validate(s: Scenario) -> None:
             )
     if (c := _concrete(s, "psi0")) and not abs(c[0][1]) < half_pi:
         raise ValueError(f"psi0[1]={float(c[0][1])!r} is at or beyond the Euler singularity |beta| = pi/2")
+    if s.max_rotation_angle is not None and (c := _concrete(s, "max_rotation_angle")) \
+            and not 0 < c[0] < math.pi:
+        raise ValueError(
+            f"max_rotation_angle must lie in (0, pi) rad (or be None for no bound), got "
+            f"max_rotation_angle={_fmt(c[0])}")
 
     if c := _concrete(s, "p0", "psi0", "v0", "x_lower", "x_upper"):
         p0, psi0, v0, lo, hi = c

@@ -33,7 +33,13 @@ class Solution:
 
     Shapes for ``n = nodes + 1`` time nodes: ``t`` (n,), ``states`` (n, 12) in the order
     ``[p, psi, v, psidot]``, ``controls`` (n, 6) = ``F_t = [f, tau]`` (inertial frame),
-    ``disturbance`` (n, 6) = ``F_dis`` (paper eq. 12), ``cost`` = ``w1 T + w2 int F_dis^T F_dis``.
+    ``disturbance`` (n, 6) = ``F_dis`` (paper eq. 12), ``cost`` = ``w1 T + w2 int F_dis^T F_dis``,
+    ``quaternions`` (n, 4) the attitude ``[w, x, y, z]`` (body -> inertial) and
+    ``angular_velocity`` (n, 3) omega (inertial). With ``attitude == "quaternion"`` the solved
+    state is ``[p, q, v, omega]`` (:mod:`jaxdetumble.quaternion_dynamics`): ``states`` is its
+    Euler-angle display (``psidot`` is non-finite at ``beta = +-pi/2``), ``quaternions`` the
+    solved attitude as it is (its norm drifts from 1 by the discretisation error), and the
+    multipliers are in the quaternion state's layout.
     KKT in these units: ``grad cost + J_c^T multipliers - bound_multipliers = 0`` on
     ``[x_k, u_k]``. ``status`` is an int array (a :class:`Status` code); ``message`` reads it. Under ``vmap``
     every field gets a leading batch axis and each element carries its own status.
@@ -49,9 +55,12 @@ class Solution:
     converged: jax.Array
     stats: SolveStats
     multipliers: jax.Array  # (nodes, n_c) defect multipliers (cost per SI unit of defect)
-    bound_multipliers: jax.Array  # (nodes + 1, 18) z_l - z_u of the [x, u] box, cost units
+    bound_multipliers: jax.Array  # (nodes + 1, 18 or 19) z_l - z_u of the [x, u] box, cost units
     scenario: object  # the Scenario that was solved
+    quaternions: jax.Array  # (nodes + 1, 4) attitude quaternion [w, x, y, z], body -> inertial
+    angular_velocity: jax.Array  # (nodes + 1, 3) omega, inertial frame (rad/s)
     method: str = dataclasses.field(default="trapezoidal", metadata=dict(static=True))
+    attitude: str = dataclasses.field(default="euler", metadata=dict(static=True))
 
     @property
     def status_enum(self) -> Status:

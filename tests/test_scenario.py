@@ -107,6 +107,11 @@ BAD = [
      r"x_upper\[4\]=1\.6.*Euler singularity"),
     ({"psi0": [0.0, math.pi / 2, 0.0]}, r"psi0\[1\]=.*Euler singularity"),
     ({"name": 3}, r"name must be a str"),
+    ({"max_rotation_angle": 0.0}, r"max_rotation_angle must lie in \(0, pi\).*max_rotation_angle=0\.0"),
+    ({"max_rotation_angle": math.pi}, r"max_rotation_angle must lie in \(0, pi\)"),
+    ({"max_rotation_angle": -0.5}, r"max_rotation_angle=-0\.5"),
+    ({"max_rotation_angle": np.nan}, r"max_rotation_angle must be finite"),
+    ({"max_rotation_angle": [1.0, 2.0]}, r"max_rotation_angle must have shape \(\)"),
 ]
 
 
@@ -123,6 +128,19 @@ def test_valid_edge_cases(paper):
     paper.replace(u_lower=paper.u_upper)  # lower == upper is allowed
     paper.replace(u_lower=np.full(6, 1.0), u_upper=np.full(6, 2.0))  # no sign requirement
     paper.replace(omega0=[0.0, 0.0, 0.2])  # psidot0[0] = 0.2, on the bound
+
+
+def test_max_rotation_angle(paper, tmp_path):
+    """Optional (None by default, no pytree leaf), float64 when given, TOML-loadable."""
+    assert paper.max_rotation_angle is None
+    s = paper.replace(max_rotation_angle=1)
+    assert s.max_rotation_angle.dtype == jnp.float64 and float(s.max_rotation_angle) == 1.0
+    assert len(jax.tree.leaves(s)) == len(jax.tree.leaves(paper)) + 1
+    assert s.replace(max_rotation_angle=None).max_rotation_angle is None
+    t = load_scenario(_write(tmp_path, 'base = "paper"\nmax_rotation_angle = 0.5\n'))
+    assert float(t.max_rotation_angle) == 0.5
+    with pytest.raises(ValueError, match=r"user\.toml.*max_rotation_angle must lie in"):
+        load_scenario(_write(tmp_path, 'base = "paper"\nmax_rotation_angle = 4.0\n'))
 
 
 def _write(tmp_path, text, name="user.toml"):

@@ -8,9 +8,8 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.dynamics import CONTROL_DIM, STATE_DIM, disturbance, state_derivative
-
-NODE_DIM = STATE_DIM + CONTROL_DIM  # [x (12), u (6)]
+from jaxdetumble.attitude import ATTITUDES, AttitudeForm
+from jaxdetumble.dynamics import CONTROL_DIM, disturbance
 
 
 class Model(NamedTuple):
@@ -19,26 +18,43 @@ class Model(NamedTuple):
     mass: jax.Array
     inertia: jax.Array
     w2: jax.Array
-
-
-def xdot(model: Model, x, u):
-    return state_derivative(x, u, model.mass, model.inertia)
+    attitude0: jax.Array | None = None  # (4,) initial attitude quaternion (quaternion form)
 
 
 def dis(x, u):
+    """F_dis (paper eq. 12); p = x[:3] in every attitude form."""
     return disturbance(x, u)
 
 
 @dataclasses.dataclass(frozen=True)
 class Transcription:
-    """Base class. Subclasses set ``name`` and ``block_size`` and implement ``interval``.
+    """Base class. Subclasses set ``name`` and implement ``interval``.
 
-    A node block starts with the node's state and control ``[x_k (12), u_k (6)]``; a
-    transcription may append extra variables (Hermite-Simpson: the interval's midpoint).
+    A node block starts with the node's state and control ``[x_k, u_k (6)]``, the state in the
+    attitude ``form`` (:mod:`jaxdetumble.attitude`: 12 entries for Euler angles, 13 for a
+    quaternion); a transcription may append extra variables (Hermite-Simpson: the interval's
+    midpoint), which :attr:`block_size` counts.
     """
 
     name: str = "base"
-    block_size: int = NODE_DIM
+    form: AttitudeForm = ATTITUDES["euler"]
+
+    @property
+    def state_dim(self) -> int:
+        return self.form.state_dim
+
+    @property
+    def node_dim(self) -> int:
+        """Entries of ``[x_k, u_k]``."""
+        return self.form.state_dim + CONTROL_DIM
+
+    @property
+    def block_size(self) -> int:
+        return self.node_dim
+
+    def xdot(self, model: Model, x, u):
+        """The state derivative in this transcription's attitude form."""
+        return self.form.state_derivative(x, u, model)
 
     def interval(self, wk, wk1, h, model: Model):
         raise NotImplementedError
@@ -62,18 +78,18 @@ class Transcription:
         return r, c, Jr, Jc
 
     def states(self, W):
-        return W[:, :STATE_DIM]
+        return W[:, :self.state_dim]
 
     def controls(self, W):
-        return W[:, STATE_DIM:NODE_DIM]
+        return W[:, self.state_dim:self.node_dim]
 
     def states_controls_dual(self, V):
-        """The ``[x_k, u_k]`` columns (N + 1, 18) of a per-block array."""
-        return V[:, :NODE_DIM]
+        """The ``[x_k, u_k]`` columns (N + 1, node_dim) of a per-block array."""
+        return V[:, :self.node_dim]
 
     def node_bounds(self, box_lo, box_hi, lo, hi):
-        """Per-block bounds from the box ``box_lo, box_hi`` (18,) on ``[x, u]`` and the node
-        bounds ``lo, hi`` (N + 1, 18), which also hold the boundary conditions."""
+        """Per-block bounds from the box ``box_lo, box_hi`` (node_dim,) on ``[x, u]`` and the
+        node bounds ``lo, hi`` (N + 1, node_dim), which also hold the boundary conditions."""
         return lo, hi
 
     def from_nodes(self, X, U, h, model: Model):
@@ -81,5 +97,5 @@ class Transcription:
         return jnp.concatenate([X, U], axis=1)
 
     def scale(self, node_scale):
-        """Variable scale per block entry from the scale (18,) of ``[x, u]``."""
+        """Variable scale per block entry from the scale (node_dim,) of ``[x, u]``."""
         return node_scale

@@ -16,20 +16,23 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.dynamics import STATE_DIM
-from jaxdetumble.transcription.base import NODE_DIM, Model, Transcription, dis, xdot
+from jaxdetumble.transcription.base import Model, Transcription, dis
 
 
 @dataclasses.dataclass(frozen=True)
 class HermiteSimpson(Transcription):
     name: str = "hermite-simpson"
-    block_size: int = 2 * NODE_DIM
+
+    @property
+    def block_size(self) -> int:
+        return 2 * self.node_dim
 
     def interval(self, wk, wk1, h, model: Model):
-        n, s = NODE_DIM, STATE_DIM
+        n, s = self.node_dim, self.state_dim
         xk, uk, xm, um = wk[:s], wk[s:n], wk[n:n + s], wk[n + s:]
         xk1, uk1 = wk1[:s], wk1[s:n]
-        fk, fm, fk1 = xdot(model, xk, uk), xdot(model, xm, um), xdot(model, xk1, uk1)
+        xdot = lambda x, u: self.xdot(model, x, u)
+        fk, fm, fk1 = xdot(xk, uk), xdot(xm, um), xdot(xk1, uk1)
         mid = xm - 0.5 * (xk + xk1) - h / 8.0 * (fk - fk1)
         simpson = xk1 - xk - h / 6.0 * (fk + 4.0 * fm + fk1)
         r = jnp.sqrt(model.w2 * h / 3.0) * jnp.concatenate(
@@ -45,7 +48,7 @@ class HermiteSimpson(Transcription):
         return jnp.concatenate([lo, mid_lo], 1), jnp.concatenate([hi, mid_hi], 1)
 
     def from_nodes(self, X, U, h, model: Model):
-        F = jax.vmap(lambda x, u: xdot(model, x, u))(X, U)
+        F = jax.vmap(lambda x, u: self.xdot(model, x, u))(X, U)
         xm = 0.5 * (X[:-1] + X[1:]) + h / 8.0 * (F[:-1] - F[1:])
         um = 0.5 * (U[:-1] + U[1:])
         mid = jnp.concatenate([xm, um], 1)

@@ -12,14 +12,12 @@ import dataclasses
 import jax.numpy as jnp
 from jax import lax
 
-from jaxdetumble.dynamics import STATE_DIM
-from jaxdetumble.transcription.base import NODE_DIM, Model, Transcription, dis, xdot
+from jaxdetumble.transcription.base import Model, Transcription, dis
 
 
 @dataclasses.dataclass(frozen=True)
 class MultipleShooting(Transcription):
     name: str = "multiple-shooting"
-    block_size: int = NODE_DIM
     substeps: int = 4
 
     def __post_init__(self):
@@ -27,8 +25,9 @@ class MultipleShooting(Transcription):
             raise ValueError(f"substeps={self.substeps!r} must be an even integer >= 2")
 
     def interval(self, wk, wk1, h, model: Model):
-        xk, uk = wk[:STATE_DIM], wk[STATE_DIM:NODE_DIM]
-        xk1, uk1 = wk1[:STATE_DIM], wk1[STATE_DIM:NODE_DIM]
+        sd, n = self.state_dim, self.node_dim
+        xk, uk = wk[:sd], wk[sd:n]
+        xk1, uk1 = wk1[:sd], wk1[sd:n]
         m = self.substeps
         dt = h / m
 
@@ -37,7 +36,7 @@ class MultipleShooting(Transcription):
 
         def rk4(x, j):
             s0 = j / m
-            f = lambda x, s: xdot(model, x, u_at(s))
+            f = lambda x, s: self.xdot(model, x, u_at(s))
             k1 = f(x, s0)
             k2 = f(x + 0.5 * dt * k1, s0 + 0.5 / m)
             k3 = f(x + 0.5 * dt * k2, s0 + 0.5 / m)

@@ -12,32 +12,30 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.dynamics import STATE_DIM
-from jaxdetumble.transcription.base import NODE_DIM, Model, Transcription, dis, xdot
-
-
-def _node(model: Model, w):
-    x, u = w[:STATE_DIM], w[STATE_DIM:NODE_DIM]
-    return xdot(model, x, u), dis(x, u)
+from jaxdetumble.transcription.base import Model, Transcription, dis
 
 
 @dataclasses.dataclass(frozen=True)
 class Trapezoidal(Transcription):
     name: str = "trapezoidal"
-    block_size: int = NODE_DIM
+
+    def _node(self, model: Model, w):
+        x, u = w[:self.state_dim], w[self.state_dim:self.node_dim]
+        return self.xdot(model, x, u), dis(x, u)
 
     def interval(self, wk, wk1, h, model: Model):
-        xk, uk = wk[:STATE_DIM], wk[STATE_DIM:NODE_DIM]
-        xk1, uk1 = wk1[:STATE_DIM], wk1[STATE_DIM:NODE_DIM]
-        defect = xk1 - xk - 0.5 * h * (xdot(model, xk, uk) + xdot(model, xk1, uk1))
+        s, n = self.state_dim, self.node_dim
+        xk, uk = wk[:s], wk[s:n]
+        xk1, uk1 = wk1[:s], wk1[s:n]
+        defect = xk1 - xk - 0.5 * h * (self.xdot(model, xk, uk) + self.xdot(model, xk1, uk1))
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([dis(xk, uk), dis(xk1, uk1)])
         return r, defect
 
     def residuals(self, W, T, nodes: int, model: Model):
         """Node-wise: each node's dynamics and disturbance evaluated once."""
         h = T / nodes
-        F, Fd = jax.vmap(lambda w: _node(model, w))(W)
-        X = W[:, :STATE_DIM]
+        F, Fd = jax.vmap(lambda w: self._node(model, w))(W)
+        X = W[:, :self.state_dim]
         c = X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([Fd[:-1], Fd[1:]], axis=1)
         return r, c
@@ -47,11 +45,11 @@ class Trapezoidal(Transcription):
         (not once per neighbouring interval), then assembled into the interval Jacobians."""
         h = T / nodes
 
-        node = lambda w: _node(model, w)
+        node = lambda w: self._node(model, w)
         (F, Fd), (JF, JD) = jax.vmap(lambda w: (node(w), jax.jacfwd(node)(w)))(W)
-        X = W[:, :STATE_DIM]
+        X = W[:, :self.state_dim]
         c = X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])
-        E = jnp.eye(STATE_DIM, NODE_DIM, dtype=W.dtype)[None]
+        E = jnp.eye(self.state_dim, self.node_dim, dtype=W.dtype)[None]
         Jc = jnp.concatenate(
             [-E - 0.5 * h * JF[:-1], E - 0.5 * h * JF[1:],
              (-0.5 / nodes * (F[:-1] + F[1:]))[..., None]], axis=2)

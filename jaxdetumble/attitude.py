@@ -1,0 +1,202 @@
+"""The attitude option: the state form the transcriptions and the NLP work in.
+
+A form fixes the state layout (``state_dim``), the dynamics every transcription calls, the
+initial state and state bounds it takes from a :class:`~jaxdetumble.scenario.Scenario`, the
+initial guess's kinematics and the conversion to the reported state. Both forms end with the
+velocities ``[v(3), rate(3)]``, so the final condition is ``x[-6:] = 0`` in either.
+
+=================  ==============================  =============================================
+                   ``"euler"`` (the paper's)       ``"quaternion"`` (singularity-free)
+=================  ==============================  =============================================
+state              [p, psi, v, psidot] (12),       [p, q, v, omega] (13), q relative to the
+                   :mod:`jaxdetumble.dynamics`     initial attitude, omega inertial,
+                                                   :mod:`jaxdetumble.quaternion_dynamics`
+attitude bound     the box x_lower[3:6],           ``max_rotation_angle`` (the rotation angle
+                   x_upper[3:6] on psi             from the initial attitude; None: unbounded);
+                                                   the psi box is ignored
+rate bound         x_lower[9:12], x_upper[9:12]    the same entries, on the components of the
+                   on psidot                       inertial angular velocity omega
+max_rotation_angle refused (ValueError): not a     ``q_w >= cos(max_rotation_angle / 2)``
+                   box on Euler angles
+singularity        beta = +-pi/2 (N(psi) of        none
+                   eq. 8 is singular)
+=================  ==============================  =============================================
+
+Forms are static (hashable) and carry no arrays; the arrays they need (mass, inertia, the
+initial attitude ``q0``) come in the transcription's ``Model``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxdetumble import dynamics, quaternion_dynamics as qd, quaternions
+from jaxdetumble.rotations import rate_matrix, rate_matrix_dot, rotation_matrix
+
+# |q| = 1 keeps every quaternion component in [-1, 1]; this box only keeps the log barrier
+# finite and is never active.
+QUATERNION_BOX = 1.5
+
+
+def decelerate(q0, qd0, lo, hi, t, T):
+    """Coordinates whose rates fall linearly from ``qd0`` to zero, early enough that the
+    distance covered, ``qd0 Ts / 2``, stays within 90% of the room to the bound ahead.
+    Returns ``(q, qd, qdd)`` at the times ``t`` (n,), each (n, len(q0))."""
+    room = jnp.where(qd0 > 0, hi - q0, q0 - lo)
+    Ts = jnp.clip(1.8 * room / jnp.maximum(jnp.abs(qd0), 1e-12), 1e-3 * T, T)[None]
+    frac = jnp.clip(1.0 - t[:, None] / Ts, 0.0, 1.0)
+    qd_ = qd0[None] * frac
+    q = q0[None] + qd0[None] * (Ts - Ts * frac**2) / 2.0
+    qdd = jnp.where(frac > 0, -qd0[None] / Ts, 0.0)
+    return q, qd_, qdd
+
+
+def _euler_torque(R, omega, omegadot, inertia):
+    """tau = I_w omegadot + omega x I_w omega (inverse of Euler's equation)."""
+    I_w = R @ inertia @ R.T
+    return I_w @ omegadot + jnp.cross(omega, I_w @ omega)
+
+
+def _concrete(*values):
+    return not any(isinstance(v, jax.core.Tracer) for v in values)
+
+
+@dataclasses.dataclass(frozen=True)
+class EulerAttitude:
+    """z-y-x Euler angles (paper eq. 7-9); singular at beta = +-pi/2."""
+
+    name: str = "euler"
+    state_dim: int = dynamics.STATE_DIM
+
+    def state_derivative(self, x, u, model):
+        return dynamics.state_derivative(x, u, model.mass, model.inertia)
+
+    def initial_state(self, scenario):
+        return scenario.x0
+
+    def state_box(self, scenario):
+        return scenario.x_lower, scenario.x_upper
+
+    def check(self, scenario):
+        """ValueError for a scenario this form cannot represent."""
+        theta = scenario.max_rotation_angle
+        if theta is not None:
+            shown = float(theta) if _concrete(theta) and np.ndim(theta) == 0 else theta
+            raise ValueError(
+                f"max_rotation_angle={shown!r} bounds the rotation angle from the initial attitude, "
+                "which the Euler-angle form (attitude='euler') cannot represent: its attitude bounds "
+                "are the boxes x_lower[3:6], x_upper[3:6] on the Euler angles. Solve with "
+                "attitude='quaternion', or set max_rotation_angle=None.")
+
+    def angular_velocity(self, x, model):
+        return rate_matrix(x[dynamics.PSI]) @ x[dynamics.PSIDOT]
+
+    def guess(self, x0, box_lo, box_hi, t, T, model):
+        """Node states (clipped to the box) and wrenches by inverse dynamics (unclipped)."""
+        P, PSI, V, PSIDOT = dynamics.P, dynamics.PSI, dynamics.V, dynamics.PSIDOT
+        q, qdot, qdd = decelerate(jnp.concatenate([x0[P], x0[PSI]]), jnp.concatenate([x0[V], x0[PSIDOT]]),
+                                  box_lo[:6], box_hi[:6], t, T)
+        X = jnp.concatenate([q[:, :3], q[:, 3:], qdot[:, :3], qdot[:, 3:]], 1)
+        X = jnp.clip(X, box_lo[None, :self.state_dim], box_hi[None, :self.state_dim]).at[0].set(x0)
+
+        def wrench(x, acc):
+            psi, psidot = x[PSI], x[PSIDOT]
+            N_ = rate_matrix(psi)
+            omegadot = rate_matrix_dot(psi, psidot) @ psidot + N_ @ acc[3:]
+            tau = _euler_torque(rotation_matrix(psi), N_ @ psidot, omegadot, model.inertia)
+            return jnp.concatenate([model.mass * acc[:3], tau])
+
+        return X, jax.vmap(wrench)(X, qdd)
+
+    def euler_states(self, X, model):
+        return X
+
+    def quaternions(self, X, model):
+        return jax.vmap(quaternions.from_euler)(X[:, dynamics.PSI])
+
+    def angular_velocities(self, X, model):
+        return jax.vmap(lambda x: self.angular_velocity(x, model))(X)
+
+
+@dataclasses.dataclass(frozen=True)
+class QuaternionAttitude:
+    """A quaternion relative to the initial attitude (:mod:`jaxdetumble.quaternion_dynamics`)."""
+
+    name: str = "quaternion"
+    state_dim: int = qd.STATE_DIM
+
+    def state_derivative(self, x, u, model):
+        return qd.state_derivative(x, u, model.mass, model.inertia, model.attitude0)
+
+    def initial_state(self, scenario):
+        return qd.initial_state(scenario.p0, scenario.v0, scenario.omega0)
+
+    def state_box(self, scenario):
+        lo, hi = scenario.x_lower, scenario.x_upper
+        theta = scenario.max_rotation_angle
+        w_lo = -QUATERNION_BOX if theta is None else jnp.cos(0.5 * theta)
+        q_lo = jnp.concatenate([jnp.reshape(w_lo, (1,)).astype(lo.dtype), jnp.full(3, -QUATERNION_BOX)])
+        q_hi = jnp.full(4, QUATERNION_BOX)
+        return (jnp.concatenate([lo[:3], q_lo, lo[6:]]), jnp.concatenate([hi[:3], q_hi, hi[6:]]))
+
+    def check(self, scenario):
+        """omega0 must lie inside the rate bounds, which this form applies to omega."""
+        omega0, lo, hi = scenario.omega0, scenario.x_lower, scenario.x_upper
+        if not _concrete(omega0, lo, hi):
+            return
+        omega0, lo, hi = np.asarray(omega0), np.asarray(lo)[9:], np.asarray(hi)[9:]
+        for i in np.flatnonzero((omega0 < lo) | (omega0 > hi)):
+            raise ValueError(
+                f"omega0[{i}]={float(omega0[i])!r} is outside [x_lower[{9 + i}], x_upper[{9 + i}]] = "
+                f"[{float(lo[i])!r}, {float(hi[i])!r}], which attitude='quaternion' applies to the "
+                "inertial angular velocity omega")
+
+    def angular_velocity(self, x, model):
+        return x[qd.OMEGA]
+
+    def guess(self, x0, box_lo, box_hi, t, T, model):
+        """Position as in the Euler form; the attitude turns about the fixed axis of omega0 at a
+        linearly falling rate, within 90% of the rotation-angle bound. Exact kinematics, so
+        the wrenches by inverse dynamics leave only the rounding in the defects' kinematic rows."""
+        p, v, a = decelerate(x0[qd.P], x0[qd.V], box_lo[:3], box_hi[:3], t, T)
+        omega0 = x0[qd.OMEGA]
+        speed = jnp.linalg.norm(omega0)
+        axis = quaternions.rotation_matrix(model.attitude0).T @ omega0 / jnp.maximum(speed, 1e-300)
+        room = 2.0 * jnp.arccos(jnp.clip(box_lo[qd.Q.start], -1.0, 1.0))  # max_rotation_angle
+        phi, phidot, phiddot = decelerate(jnp.zeros(1), speed[None], -room[None], room[None], t, T)
+        q = jax.vmap(lambda ang: quaternions.from_axis_angle(axis, ang))(phi[:, 0])
+        unit = omega0 / jnp.maximum(speed, 1e-300)
+        omega, omegadot = phidot * unit[None], phiddot * unit[None]
+        X = jnp.concatenate([p, q, v, omega], 1)
+        X = jnp.clip(X, box_lo[None, :self.state_dim], box_hi[None, :self.state_dim]).at[0].set(x0)
+
+        def wrench(x, acc, omegadot):
+            R = quaternions.rotation_matrix(qd.attitude(x, model.attitude0))
+            return jnp.concatenate([model.mass * acc, _euler_torque(R, x[qd.OMEGA], omegadot, model.inertia)])
+
+        return X, jax.vmap(wrench)(X, a, omegadot)
+
+    def euler_states(self, X, model):
+        return qd.euler_states(X, model.attitude0)
+
+    def quaternions(self, X, model):
+        return jax.vmap(qd.attitude, in_axes=(0, None))(X, model.attitude0)
+
+    def angular_velocities(self, X, model):
+        return X[:, qd.OMEGA]
+
+
+AttitudeForm = EulerAttitude | QuaternionAttitude
+ATTITUDES = {"euler": EulerAttitude(), "quaternion": QuaternionAttitude()}
+
+
+def get_attitude(attitude: str):
+    """The form named ``attitude`` (``"euler"`` or ``"quaternion"``); ValueError otherwise."""
+    try:
+        return ATTITUDES[attitude]
+    except (KeyError, TypeError):
+        raise ValueError(f"attitude={attitude!r} is not one of {sorted(ATTITUDES)}") from None
