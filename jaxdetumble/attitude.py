@@ -160,16 +160,16 @@ class QuaternionAttitude:
 
     def guess(self, x0, box_lo, box_hi, t, T, model):
         """Position as in the Euler form; the attitude turns about the fixed axis of omega0 at a
-        linearly falling rate, within 90% of the rotation-angle bound. Exact kinematics, so
-        the wrenches by inverse dynamics leave only the rounding in the defects' kinematic rows."""
+        linearly falling rate, within 90% of the rotation-angle bound (an exact solution of the
+        kinematics); wrenches by inverse dynamics."""
         p, v, a = decelerate(x0[qd.P], x0[qd.V], box_lo[:3], box_hi[:3], t, T)
         omega0 = x0[qd.OMEGA]
-        speed = jnp.linalg.norm(omega0)
-        axis = quaternions.rotation_matrix(model.attitude0).T @ omega0 / jnp.maximum(speed, 1e-300)
+        speed = jnp.sqrt(omega0 @ omega0 + 1e-300)  # > 0, differentiable at omega0 = 0
+        axis = quaternions.rotation_matrix(model.attitude0).T @ omega0 / speed
         room = 2.0 * jnp.arccos(jnp.clip(box_lo[qd.Q.start], -1.0, 1.0))  # max_rotation_angle
         phi, phidot, phiddot = decelerate(jnp.zeros(1), speed[None], -room[None], room[None], t, T)
         q = jax.vmap(lambda ang: quaternions.from_axis_angle(axis, ang))(phi[:, 0])
-        unit = omega0 / jnp.maximum(speed, 1e-300)
+        unit = omega0 / speed
         omega, omegadot = phidot * unit[None], phiddot * unit[None]
         X = jnp.concatenate([p, q, v, omega], 1)
         X = jnp.clip(X, box_lo[None, :self.state_dim], box_hi[None, :self.state_dim]).at[0].set(x0)

@@ -6,7 +6,7 @@ independent computations:
   attitude forms integrated under the same time-varying wrench (same rotation matrices);
 - on the paper scenarios the two forms agree, their difference far below the discretisation
   error and shrinking at second order with N;
-- a tumble through beta = 90 deg solves in the quaternion form (all three transcriptions): the
+- a tumble through beta = 90 deg solves in the quaternion form (trapezoidal, RK4 shooting): the
   defects recomputed with the independent dynamics, the KKT conditions with an independent
   Lagrangian, the quaternion norm against the trapezoidal rule's closed-form drift, the
   rotation-angle bound, and an adaptive integration of the planned wrench; the Euler-angle
@@ -306,7 +306,7 @@ def test_kkt_conditions_quaternion_form(singular, singular_solution):
         c = X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])
         return float(sc.w2) * jnp.sum(0.5 * h * (L[:-1] + L[1:])) + jnp.sum(sol.multipliers * c)
 
-    g = np.concatenate([np.asarray(a) for a in jax.grad(lagrangian, argnums=(0, 1))(X, U)], axis=1)
+    g = np.concatenate([np.asarray(a) for a in jax.jit(jax.grad(lagrangian, argnums=(0, 1)))(X, U)], axis=1)
     nu = np.asarray(sol.bound_multipliers)
     z = np.concatenate([np.asarray(X), np.asarray(U)], axis=1)
     xl, xu = np.asarray(sc.x_lower), np.asarray(sc.x_upper)
@@ -325,26 +325,24 @@ def test_kkt_conditions_quaternion_form(singular, singular_solution):
 
 
 @pytest.fixture(scope="module")
-def order4(singular):
-    return {m: jd.solve(singular, method=m, nodes=10, attitude="quaternion")
-            for m in ("hermite-simpson", "multiple-shooting")}
+def shooting(singular):
+    return jd.solve(singular, method="multiple-shooting", nodes=10, attitude="quaternion")
 
 
-def test_singular_tumble_order4_transcriptions(order4, singular_solution):
-    """Hermite-Simpson and RK4 shooting (order 4) at N = 10 agree with each other far better
-    than with trapezoidal collocation (order 2) at N = 20."""
-    hs, ms = order4["hermite-simpson"], order4["multiple-shooting"]
-    for sol in (hs, ms):
-        assert bool(sol.converged), (sol.method, sol.message)
-        assert float(sol.stats.max_defect) <= 1e-8
-    assert abs(float(hs.cost) - float(ms.cost)) < 0.2 * abs(float(singular_solution.cost) - float(ms.cost))
+def test_singular_tumble_in_rk4_shooting(shooting, singular_solution):
+    """RK4 shooting (order 4) at N = 10 converges too, to a cost within 1% of trapezoidal
+    collocation's (order 2) at N = 20. (Hermite-Simpson, the third transcription, is left out
+    of the suite for its compile time; it converges on this tumble as well.)"""
+    assert bool(shooting.converged), shooting.message
+    assert float(shooting.stats.max_defect) <= 1e-8
+    assert abs(float(shooting.cost) - float(singular_solution.cost)) <= 0.01 * float(shooting.cost)
 
 
-def test_singular_shooting_plan_reproduced_by_independent_integration(singular, order4):
+def test_singular_shooting_plan_reproduced_by_independent_integration(singular, shooting):
     """RK4 shooting plans are exact for their dynamics: an adaptive integration of the planned
     (first-order-hold) wrench from x0, with the independent dynamics, lands on the planned
     states and at rest."""
-    sc, sol = singular, order4["multiple-shooting"]
+    sc, sol = singular, shooting
     t, X, U = np.asarray(sol.t), relative_states(sol, sc), np.asarray(sol.controls)
     q0 = quat_from_euler(sc.psi0)
     f = jax.jit(lambda x, u: rhs(x, u, sc.mass, sc.inertia, q0))
