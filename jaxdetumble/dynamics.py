@@ -49,7 +49,12 @@ def inv3(A):
 
 def angular_acceleration(psi, omega, tau, inertia):
     """omegadot = I_w^-1 (tau - omega x (I_w omega)) (Euler's equation, inertial frame)."""
-    R = rotation_matrix(psi)
+    return euler_equation(rotation_matrix(psi), omega, tau, inertia)
+
+
+def euler_equation(R, omega, tau, inertia):
+    """:func:`angular_acceleration` for the attitude matrix ``R`` (body -> inertial), whatever
+    parametrises it (Euler angles here, a quaternion in :mod:`jaxdetumble.quaternion_dynamics`)."""
     I_w = R @ inertia @ R.T
     rhs = tau - jnp.cross(omega, I_w @ omega)
     # I_w^-1 = R I_b^-1 R^T (closed-form 3x3 inverse: cheap under vmap, differentiable).
@@ -112,13 +117,14 @@ def disturbance(x, u):
 
 
 def disturbance_jacobian(x, u):
-    """d F_dis / d[x, u] (6, 18) of eq. 12 (bilinear in p and f)."""
+    """d F_dis / d[x, u] (6, n + 6) of eq. 12 (bilinear in p and f) for a state x (n,) that
+    starts with p (any attitude form)."""
     p, f = x[P], u[:3]
-    eye, zero = jnp.eye(3, dtype=x.dtype), jnp.zeros((3, 3), x.dtype)
-    return jnp.block([
-        [zero, zero, zero, zero, -eye, zero],
-        [skew(f), zero, zero, zero, -skew(p), -eye],
-    ])
+    eye = jnp.eye(3, dtype=x.dtype)
+    J = jnp.zeros((6, x.shape[0] + 6), x.dtype).at[3:, 0:3].set(skew(f))
+    n = x.shape[0]
+    J = J.at[:3, n:n + 3].set(-eye).at[3:, n:n + 3].set(-skew(p)).at[3:, n + 3:].set(-eye)
+    return J
 
 
 def wrench_map(r):

@@ -18,8 +18,8 @@ from jaxdetumble.transcription.base import Transcription
 N = 6
 
 
-def _models(scenario, seed):
-    problem = _nlp.build_nlp(scenario, "trapezoidal", N)
+def _models(scenario, seed, attitude="euler"):
+    problem = _nlp.build_nlp(scenario, "trapezoidal", N, attitude=attitude)
     Z, zT = _nlp.initial_guess(problem, scenario)
     rng = np.random.default_rng(seed)
     Z = Z + 0.3 * rng.normal(size=Z.shape)
@@ -31,11 +31,12 @@ def _models(scenario, seed):
     return problem.transcription.local_model(*args), generic
 
 
-@pytest.mark.parametrize("name", ["paper", "time-weighted"])
-def test_node_model_equals_interval_model(name):
+@pytest.mark.parametrize("name, attitude", [("paper", "euler"), ("time-weighted", "euler"),
+                                            ("time-weighted", "quaternion")])
+def test_node_model_equals_interval_model(name, attitude):
     scenario = jd.load_scenario(name).replace(
         inertia=jnp.array([[60.0, 4.0, -2.0], [4.0, 45.0, 3.0], [-2.0, 3.0, 70.0]]))
-    node, interval = _models(scenario, 0)
+    node, interval = _models(scenario, 0, attitude)
     assert type(node).__name__ == "NodeModel"
     np.testing.assert_allclose(node.r, interval.r, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(node.c, interval.c, rtol=1e-12, atol=1e-14)

@@ -12,33 +12,32 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxdetumble.dynamics import STATE_DIM, disturbance, disturbance_jacobian, state_derivative_jacobian
+from jaxdetumble.dynamics import disturbance, disturbance_jacobian
 from jaxdetumble.local_model import NodeModel
-from jaxdetumble.transcription.base import NODE_DIM, Model, Transcription, dis, xdot
-
-
-def _node(model: Model, w):
-    x, u = w[:STATE_DIM], w[STATE_DIM:NODE_DIM]
-    return xdot(model, x, u), dis(x, u)
+from jaxdetumble.transcription.base import Model, Transcription, dis
 
 
 @dataclasses.dataclass(frozen=True)
 class Trapezoidal(Transcription):
     name: str = "trapezoidal"
-    block_size: int = NODE_DIM
+
+    def _node(self, model: Model, w):
+        x, u = w[:self.state_dim], w[self.state_dim:self.node_dim]
+        return self.xdot(model, x, u), dis(x, u)
 
     def interval(self, wk, wk1, h, model: Model):
-        xk, uk = wk[:STATE_DIM], wk[STATE_DIM:NODE_DIM]
-        xk1, uk1 = wk1[:STATE_DIM], wk1[STATE_DIM:NODE_DIM]
-        defect = xk1 - xk - 0.5 * h * (xdot(model, xk, uk) + xdot(model, xk1, uk1))
+        s, n = self.state_dim, self.node_dim
+        xk, uk = wk[:s], wk[s:n]
+        xk1, uk1 = wk1[:s], wk1[s:n]
+        defect = xk1 - xk - 0.5 * h * (self.xdot(model, xk, uk) + self.xdot(model, xk1, uk1))
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([dis(xk, uk), dis(xk1, uk1)])
         return r, defect
 
     def residuals(self, W, T, nodes: int, model: Model):
         """Node-wise: each node's dynamics and disturbance evaluated once."""
         h = T / nodes
-        F, Fd = jax.vmap(lambda w: _node(model, w))(W)
-        X = W[:, :STATE_DIM]
+        F, Fd = jax.vmap(lambda w: self._node(model, w))(W)
+        X = W[:, :self.state_dim]
         c = X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([Fd[:-1], Fd[1:]], axis=1)
         return r, c
@@ -48,11 +47,11 @@ class Trapezoidal(Transcription):
         """Node-wise: each node's dynamics and disturbance are differentiated once (the
         interval Jacobians are never formed; :class:`~jaxdetumble.local_model.NodeModel`)."""
         h = T / nodes
-        X, U = W[:, :STATE_DIM], W[:, STATE_DIM:NODE_DIM]
-        F, JF = jax.vmap(lambda x, u: state_derivative_jacobian(x, u, model.mass, model.inertia))(X, U)
+        X, U = W[:, :self.state_dim], W[:, self.state_dim:self.node_dim]
+        F, JF = jax.vmap(lambda x, u: self.form.state_derivative_jacobian(x, u, model))(X, U)
         Fd, JD = jax.vmap(disturbance)(X, U), jax.vmap(disturbance_jacobian)(X, U)
         col, row = scale[None, None], 1.0 / defect_scale[None, :, None]
-        E = jnp.eye(STATE_DIM, NODE_DIM, dtype=W.dtype)[None]
+        E = jnp.eye(self.state_dim, self.node_dim, dtype=W.dtype)[None]
         k = jnp.sqrt(model.w2 * h / cost_scale)
         rd = k * Fd
         return NodeModel(
