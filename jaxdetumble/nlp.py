@@ -62,6 +62,41 @@ def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50) -> NLP:
     tr = get_transcription(method) if isinstance(method, str) else method
     box_lo, box_hi = _box(scenario)
     _check_final_condition(box_lo, box_hi)
+    lo, hi, T_lo, T_hi = _bounds(scenario, tr, nodes)
+    width = 0.5 * (box_hi - box_lo)
+    scale = tr.scale(jnp.where(width > 0, width, 1.0))
+    free = scenario.T is None
+    T_scale = jnp.maximum(0.5 * (T_hi - T_lo), 0.5 * T_hi)
+    model = _model(scenario)
+    n_c = jax.eval_shape(lambda w: tr.interval(w, w, 1.0, model)[1], lo[0]).shape[0]
+    defect_scale = jnp.tile(scale[:STATE_DIM], n_c // STATE_DIM)
+    lo_s, hi_s = _scaled_bounds(lo, hi, scale)
+    nlp = NLP(tr, nodes, free, model, jnp.asarray(scenario.w1), lo_s, hi_s, scale,
+              T_lo / T_scale, T_hi / T_scale, T_scale, jnp.asarray(1.0), defect_scale, scenario.x0)
+    Z, zT = initial_guess(nlp, scenario)
+    cost0 = objective_unnormalised(nlp, Z, zT)
+    return dataclasses.replace(nlp, cost_scale=jnp.maximum(cost0, 1e-12))
+
+
+def with_parameters(nlp: NLP, scenario) -> NLP:
+    """``nlp`` with every value that depends on ``scenario`` recomputed from it (model, ``w1``,
+    bounds, boundary conditions, a fixed T) and the scales kept: the same NLP in the same
+    scaled variables, now a function of the scenario (differentiable; see ``implicit.py``)."""
+    lo, hi, T_lo, T_hi = _bounds(scenario, nlp.transcription, nlp.nodes)
+    lo_s, hi_s = _scaled_bounds(lo, hi, nlp.scale)
+    return dataclasses.replace(
+        nlp, model=_model(scenario), w1=jnp.asarray(scenario.w1), lower=lo_s, upper=hi_s,
+        T_lower=T_lo / nlp.T_scale, T_upper=T_hi / nlp.T_scale, x0=scenario.x0)
+
+
+def _model(scenario) -> Model:
+    return Model(jnp.asarray(scenario.mass), jnp.asarray(scenario.inertia), jnp.asarray(scenario.w2))
+
+
+def _bounds(scenario, tr: Transcription, nodes: int):
+    """Node bounds ``(lo, hi)`` (N + 1, b) in SI units, boundary conditions included
+    (``x_0 = x(t0)``, ``v(T) = psidot(T) = 0``), and the bounds of T (equal when T is fixed)."""
+    box_lo, box_hi = _box(scenario)
     x0 = scenario.x0
     lo = jnp.broadcast_to(box_lo, (nodes + 1, box_lo.size))
     hi = jnp.broadcast_to(box_hi, (nodes + 1, box_hi.size))
@@ -69,25 +104,17 @@ def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50) -> NLP:
     final = jnp.r_[V.start:V.stop, PSIDOT.start:PSIDOT.stop]
     lo, hi = lo.at[-1, final].set(0.0), hi.at[-1, final].set(0.0)
     lo, hi = tr.node_bounds(box_lo, box_hi, lo, hi)
-    width = 0.5 * (box_hi - box_lo)
-    scale = tr.scale(jnp.where(width > 0, width, 1.0))
-    free = scenario.T is None
-    if free:
+    if scenario.T is None:
         T_lo, T_hi = scenario.T_bounds[0], scenario.T_bounds[1]
     else:
         T_lo = T_hi = jnp.asarray(scenario.T, jnp.float64)
-    T_scale = jnp.maximum(0.5 * (T_hi - T_lo), 0.5 * T_hi)
-    model = Model(jnp.asarray(scenario.mass), jnp.asarray(scenario.inertia), jnp.asarray(scenario.w2))
-    n_c = jax.eval_shape(lambda w: tr.interval(w, w, 1.0, model)[1], lo[0]).shape[0]
-    defect_scale = jnp.tile(scale[:STATE_DIM], n_c // STATE_DIM)
+    return lo, hi, T_lo, T_hi
+
+
+def _scaled_bounds(lo, hi, scale):
     # Fixed variables (lower == upper) must stay exactly fixed after scaling, whatever XLA fuses.
     lo_s = lo / scale[None]
-    hi_s = jnp.where(hi == lo, lo_s, hi / scale[None])
-    nlp = NLP(tr, nodes, free, model, jnp.asarray(scenario.w1), lo_s, hi_s, scale,
-              T_lo / T_scale, T_hi / T_scale, T_scale, jnp.asarray(1.0), defect_scale, x0)
-    Z, zT = initial_guess(nlp, scenario)
-    cost0 = objective_unnormalised(nlp, Z, zT)
-    return dataclasses.replace(nlp, cost_scale=jnp.maximum(cost0, 1e-12))
+    return lo_s, jnp.where(hi == lo, lo_s, hi / scale[None])
 
 
 def _check_final_condition(box_lo, box_hi):

@@ -30,7 +30,7 @@ def timed_solve(scenario, method="trapezoidal", nodes=50, options=None):
     t0 = time.perf_counter()
     compiled = _solve.lower(scenario, method, nodes, options).compile()
     t1 = time.perf_counter()
-    solution = jax.block_until_ready(compiled(scenario))
+    solution = jax.block_until_ready(compiled(scenario))[0]
     t2 = time.perf_counter()
     return solution, t1 - t0, t2 - t1
 

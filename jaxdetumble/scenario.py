@@ -178,8 +178,8 @@ def _is_traced(value) -> bool:
 
 
 def _as_float64(field, value):
-    if _is_traced(value):
-        return value
+    if _is_traced(value):  # a traced conversion (e.g. a weakly typed tracer under grad)
+        return value if value.dtype == jnp.float64 and not value.weak_type else value.astype(jnp.float64)
     try:
         return jnp.asarray(value, dtype=jnp.float64)
     except (TypeError, ValueError) as e:
@@ -199,6 +199,12 @@ def _concrete(s, *fields):
 
 
 def _validate(s: Scenario) -> None:
+    # Concrete values are checked even while a jit traces (grad or jit of a replace).
+    with jax.ensure_compile_time_eval():
+        _validate_concrete(s)
+
+
+def _validate_concrete(s: Scenario) -> None:
     for field, shape in _SHAPES.items():
         value = getattr(s, field)
         if value is None or _is_traced(value):

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
 import jax.numpy as jnp
 
+from jaxdetumble import implicit as _implicit
 from jaxdetumble import nlp as _nlp
 from jaxdetumble.dynamics import STATE_DIM, disturbance
 from jaxdetumble.solution import Solution, SolveStats
@@ -22,9 +24,10 @@ def check_solve_args(scenario, method, nodes):
         raise ValueError(f"nodes={nodes!r} must be an integer >= 2 (the number of intervals)")
     if not hasattr(scenario, "x_lower"):
         raise ValueError(f"scenario={scenario!r} is not a Scenario (see jaxdetumble.load_scenario)")
-    box_lo = jnp.concatenate([scenario.x_lower, scenario.u_lower])
-    box_hi = jnp.concatenate([scenario.x_upper, scenario.u_upper])
-    _nlp._check_final_condition(box_lo, box_hi)
+    with jax.ensure_compile_time_eval():  # concrete bounds are checked under jit too
+        box_lo = jnp.concatenate([scenario.x_lower, scenario.u_lower])
+        box_hi = jnp.concatenate([scenario.x_upper, scenario.u_upper])
+        _nlp._check_final_condition(box_lo, box_hi)
 
 
 def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
@@ -34,33 +37,63 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     ``method``: ``"trapezoidal"`` (canonical), ``"hermite-simpson"`` or ``"multiple-shooting"``;
     ``nodes``: the number N of uniform intervals (N + 1 nodes). Jitted and cached per
     (method, nodes, options, fixed/free T); works under ``jit`` and ``vmap`` over scenarios.
+    Differentiable (``jax.grad``, ``jvp``, ``jacfwd``, ``jacrev``) with respect to the
+    scenario's array fields, by implicit differentiation of the optimality conditions
+    (:mod:`jaxdetumble.implicit`); NaN derivatives when the solve did not converge.
     """
     check_solve_args(scenario, method, nodes)
-    return _solve(scenario, method, nodes, options or SolverOptions())
+    return _solve_differentiable(scenario, method, nodes, options or SolverOptions())
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3))
+def _solve_differentiable(scenario, method, nodes, options):
+    return _solve(scenario, method, nodes, options)[0]
+
+
+@_solve_differentiable.defjvp
+def _solve_jvp(method, nodes, options, primals, tangents):
+    # The compiled solve (cached) gives the optimum; only the tangent map is traced anew.
+    # Differentiating solution_from_state alone would give the same result (its implicit_point
+    # carries the derivatives); this rule just keeps grad / jvp from recompiling the solver.
+    _, problem, state = _solve(primals[0], method, nodes, options)
+    return _solution_jvp(problem, state, primals[0], tangents[0])
+
+
+@jax.jit
+def _solution_jvp(problem, state, scenario, tangent):
+    return jax.jvp(lambda s: solution_from_state(problem, s, state), (scenario,), (tangent,))
 
 
 @functools.partial(jax.jit, static_argnums=(1, 2, 3))
 def _solve(scenario, method, nodes, options):
-    problem = _nlp.build_nlp(scenario, method, nodes)
-    Z0, zT0 = _nlp.initial_guess(problem, scenario)
+    """``(Solution, NLP, final SolverState)``."""
+    # The solver loop sees no tangents: derivatives come from implicit.implicit_point.
+    fixed = jax.lax.stop_gradient(scenario)
+    problem = _nlp.build_nlp(fixed, method, nodes)
+    Z0, zT0 = _nlp.initial_guess(problem, fixed)
     state = run(problem, Z0, zT0, options)
-    return solution_from_state(problem, scenario, state)
+    return solution_from_state(problem, scenario, state), problem, state
 
 
 def solution_from_state(problem, scenario, state) -> Solution:
-    """The public :class:`Solution` of a final :class:`SolverState` (traceable, vmappable)."""
-    W, T = problem.unscale(state.Z.z, state.T.z)
+    """The public :class:`Solution` of a final :class:`SolverState` (traceable, vmappable).
+
+    Differentiable with respect to ``scenario`` by implicit differentiation of the optimality
+    conditions (:mod:`jaxdetumble.implicit`); ``problem`` and ``state`` are constants."""
+    problem, state = jax.lax.stop_gradient((problem, state))
+    point, held = _implicit.kkt_point(problem, state)
+    point = _implicit.implicit_point(problem, scenario, point, held, _implicit.converged(state))
+    live = dataclasses.replace(problem, model=_nlp._model(scenario), w1=jnp.asarray(scenario.w1))
+    W, T = problem.unscale(point.Z, point.zT)
     tr = problem.transcription
     X, U = tr.states(W), tr.controls(W)
     Fdis = jax.vmap(disturbance)(X, U)
-    cost = _nlp.objective_unnormalised(problem, state.Z.z, state.T.z)
-    # First-order multiplier estimate at the returned point (the one its stationarity measures).
-    _, c_scaled = _nlp.scaled_residuals(problem, state.Z.z, state.T.z)
-    lam = state.lam + state.rho * c_scaled
+    cost = _nlp.objective_unnormalised(live, point.Z, point.zT)
+    W0, T0 = problem.unscale(state.Z.z, state.T.z)
     lo, hi = problem.lower * problem.scale[None], problem.upper * problem.scale[None]
     T_lo, T_hi = problem.T_lower * problem.T_scale, problem.T_upper * problem.T_scale
     bound_violation = jnp.maximum(
-        jnp.max(jnp.maximum(lo - W, W - hi)), jnp.maximum(T_lo - T, T - T_hi))
+        jnp.max(jnp.maximum(lo - W0, W0 - hi)), jnp.maximum(T_lo - T0, T0 - T_hi))
     stats = SolveStats(
         gn_iterations=state.steps, outer_iterations=state.outer, max_defect=state.max_defect,
         max_bound_violation=jnp.maximum(bound_violation, 0.0), stationarity=state.kkt_error,
@@ -69,8 +102,7 @@ def solution_from_state(problem, scenario, state) -> Solution:
         t=jnp.linspace(0.0, 1.0, problem.nodes + 1) * T, T=T, states=X, controls=U,
         disturbance=Fdis, cost=cost, status=state.status,
         converged=state.status == int(Status.CONVERGED), stats=stats,
-        multipliers=lam * problem.cost_scale / problem.defect_scale[None],
-        bound_multipliers=tr.states_controls_dual(
-            (state.Z.zl - state.Z.zu) * problem.cost_scale / problem.scale[None]),
+        multipliers=point.lam * problem.cost_scale / problem.defect_scale[None],
+        bound_multipliers=tr.states_controls_dual(point.nu * problem.cost_scale / problem.scale[None]),
         scenario=scenario,
         method=tr.name)

@@ -35,10 +35,14 @@ class Transcription:
 
     A node block starts with the node's state and control ``[x_k (12), u_k (6)]``; a
     transcription may append extra variables (Hermite-Simpson: the interval's midpoint).
+    ``own_defects``: how many leading defects of interval k constrain block k's own extra
+    variables (Hermite-Simpson: the midpoint defects); the others determine block k + 1. The
+    implicit derivatives (:mod:`jaxdetumble.implicit`) order their KKT system by it.
     """
 
     name: str = "base"
     block_size: int = NODE_DIM
+    own_defects: int = 0
 
     def interval(self, wk, wk1, h, model: Model):
         raise NotImplementedError

@@ -24,6 +24,7 @@ from jaxdetumble.transcription.base import NODE_DIM, Model, Transcription, dis, 
 class HermiteSimpson(Transcription):
     name: str = "hermite-simpson"
     block_size: int = 2 * NODE_DIM
+    own_defects: int = STATE_DIM  # the midpoint defects, solved for block k's midpoint
 
     def interval(self, wk, wk1, h, model: Model):
         n, s = NODE_DIM, STATE_DIM
