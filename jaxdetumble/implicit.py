@@ -150,12 +150,12 @@ def kkt_blocks(Hk, Jc, held: ActiveSet | None, own_defects: int) -> banded_lu.Bl
     ri, rj = rel[:, None], rel[None, :]
     i, j = off[:, None], off[None, :]
     bi = jnp.broadcast_to(blk[:, :, None], Kl.shape)
-    D = jnp.zeros((N + 1, B, B), dt).at[bi, i, j].add(Kl * ((ri == rj) & (ri < 2)))
-    U = jnp.zeros((N, B, B), dt).at[k[:, :, None], i, j].add(Kl * ((ri == 0) & (rj == 1)))
-    L = jnp.zeros((N, B, B), dt).at[k[:, :, None], i, j].add(Kl * ((ri == 1) & (rj == 0)))
+    D = jnp.zeros((N + 1, B, B), dt).at[bi, i, j].add(Kl * ((ri == rj) & (ri < 2))[None])
+    U = jnp.zeros((N, B, B), dt).at[k[:, :, None], i, j].add(Kl * ((ri == 0) & (rj == 1))[None])
+    L = jnp.zeros((N, B, B), dt).at[k[:, :, None], i, j].add(Kl * ((ri == 1) & (rj == 0))[None])
     t = 2 * b  # local index of zT
-    e = jnp.zeros((N + 1, B), dt).at[blk, off[None]].add(Kl[:, :, t] * (rel < 2))
-    f = jnp.zeros((N + 1, B), dt).at[blk, off[None]].add(Kl[:, t, :] * (rel < 2))
+    e = jnp.zeros((N + 1, B), dt).at[blk, off[None]].add(Kl[:, :, t] * (rel < 2)[None])
+    f = jnp.zeros((N + 1, B), dt).at[blk, off[None]].add(Kl[:, t, :] * (rel < 2)[None])
     d = jnp.sum(Kl[:, t, t])
     # Unit rows: the pads, and (with an active set) the held variables.
     unit = jnp.zeros((N + 1, B), bool).at[0, own_defects:n_c].set(True).at[N, :own_defects].set(True)

@@ -55,8 +55,17 @@ def _solve_jvp(method, nodes, options, primals, tangents):
     # The compiled solve (cached) gives the optimum; only the tangent map is traced anew.
     # Differentiating solution_from_state alone would give the same result (its implicit_point
     # carries the derivatives); this rule just keeps grad / jvp from recompiling the solver.
-    _, problem, state = _solve(primals[0], method, nodes, options)
+    _, problem, state = _solve_for_rule(primals[0], method, nodes, options)
     return _solution_jvp(problem, state, primals[0], tangents[0])
+
+
+def _solve_for_rule(scenario, method, nodes, options):
+    """``_solve`` from inside the JVP rule. With concrete values, through the ahead-of-time
+    path: a jitted call made while ``grad`` linearises misses jit's executable cache and would
+    recompile the solver, while ``lower().compile()`` finds the executable already built."""
+    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scenario)):
+        return _solve(scenario, method, nodes, options)
+    return _solve.lower(scenario, method, nodes, options).compile()(scenario)
 
 
 @jax.jit
