@@ -181,7 +181,8 @@ def _as_float64(field, value):
     if _is_traced(value):  # a traced conversion (e.g. a weakly typed tracer under grad)
         return value if value.dtype == jnp.float64 and not value.weak_type else value.astype(jnp.float64)
     try:
-        return jnp.asarray(value, dtype=jnp.float64)
+        with jax.ensure_compile_time_eval():  # a concrete value stays concrete under jit
+            return jnp.asarray(value, dtype=jnp.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{field}: cannot convert {value!r} to a float64 array ({e})") from None
 

@@ -43,3 +43,29 @@ def test_indefinite_matrix_is_flagged():
     H, D, O, rng = _random_banded(5, 3, 2)
     x, ok = banded.solve(D.at[2].set(-jnp.eye(3)), O, jnp.ones((5, 3)))
     assert not bool(ok)
+
+
+def test_block_lu_solves_and_transposes_like_dense():
+    """The unsymmetric bordered block LU (banded_lu) against dense LU, for K and K^T (the
+    transpose that reverse mode uses), and the matvec against the dense matrix."""
+    from jaxdetumble import banded_lu
+
+    rng = np.random.default_rng(4)
+    n, B = 6, 5
+    K = banded_lu.Blocks(
+        jnp.asarray(rng.normal(size=(n, B, B)) + 4.0 * np.eye(B)), jnp.asarray(rng.normal(size=(n - 1, B, B))),
+        jnp.asarray(rng.normal(size=(n - 1, B, B))), jnp.asarray(rng.normal(size=(n, B))),
+        jnp.asarray(rng.normal(size=(n, B))), jnp.asarray(3.0))
+    dense = np.asarray(banded_lu.to_dense(K))
+    assert dense.shape == (n * B + 1, n * B + 1) and not np.allclose(dense, dense.T)
+    r, s = jnp.asarray(rng.normal(size=(n, B))), jnp.asarray(0.4)
+    rhs = np.r_[np.asarray(r).ravel(), 0.4]
+    x, t = jax.jit(banded_lu.solve)(K, r, s)
+    np.testing.assert_allclose(np.r_[np.asarray(x).ravel(), float(t)], np.linalg.solve(dense, rhs), rtol=1e-11, atol=1e-12)
+    y, u = banded_lu.matvec(K, r, s)
+    np.testing.assert_allclose(np.r_[np.asarray(y).ravel(), float(u)], dense @ rhs, rtol=1e-13, atol=1e-13)
+    # Reverse mode through the solve is a solve with K^T.
+    c = jnp.asarray(rng.normal(size=(n, B)))
+    gr, gs = jax.grad(lambda r, s: jnp.vdot(c, banded_lu.solve(K, r, s)[0]), argnums=(0, 1))(r, s)
+    ref = np.linalg.solve(dense.T, np.r_[np.asarray(c).ravel(), 0.0])
+    np.testing.assert_allclose(np.r_[np.asarray(gr).ravel(), float(gs)], ref, rtol=1e-11, atol=1e-12)

@@ -17,6 +17,8 @@ import jaxdetumble as jd
 from benchmarks.ipopt_reference import IpoptReference
 from jaxdetumble.dynamics import disturbance
 
+# At N = 50 the paper optimum comes to rest 3e-5 m from x_upper[0]: a step of 1e-4 m in p0
+# changes its active set. At N = 10 every bound is clearly active or clearly inactive.
 N = 10
 # Relative tolerances: the primal outputs to 1e-5; the multipliers to 1e-4, since a re-solve's
 # multipliers carry noise of about 1e-10 absolute, which central differences divide by 2 h.
@@ -200,7 +202,7 @@ def test_hermite_simpson_matches_finite_differences(paper):
     the paper scenario Hermite-Simpson leaves the target resting on x_upper[0] with
     multipliers ~1e-5, a weakly active (degenerate) set that a step can flip."""
     sc = paper.replace(x_lower=paper.x_lower.at[:3].add(-0.5), x_upper=paper.x_upper.at[:3].add(0.5))
-    nodes, names = 8, FIXED_T
+    nodes, names = 20, FIXED_T  # as in tests/test_solver.py
     fun = lambda q: jd_outputs(sc, q, method="hermite-simpson", nodes=nodes)  # noqa: E731
     p = params_of(sc)
     J, values = jax.jacfwd(fun)(p), fun(p)

@@ -205,3 +205,14 @@ def test_grad(paper):
     g = jax.grad(lambda s: s.x0[9] + s.mass)(paper)
     assert isinstance(g, Scenario) and float(g.mass) == 1.0 and float(g.w1) == 0.0
     np.testing.assert_allclose(g.omega0, [0.0, 0.0, 1.0], atol=1e-15)  # psidot0[0] = omega_z at psi = 0
+
+
+def test_replace_with_a_tracer_under_jit(paper):
+    """A traced field skips validation; the concrete fields are still checked while jit
+    traces (and a weakly typed tracer comes out float64)."""
+    out = jax.jit(jax.grad(lambda m: paper.replace(mass=m).x0[9] * paper.replace(mass=m).mass))(100.0)
+    assert float(out) == pytest.approx(float(paper.x0[9]))
+    with pytest.raises(ValueError, match=r"v0\[0\]=0.5 outside bounds"):
+        jax.jit(lambda m: paper.replace(mass=m, v0=np.array([0.5, 0.0, 0.0])).mass)(100.0)
+    dtype = jax.jit(lambda m: paper.replace(mass=m).mass)(jnp.asarray(3)).dtype
+    assert dtype == jnp.float64
