@@ -7,6 +7,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdetumble import implicit as _implicit
 from jaxdetumble import nlp as _nlp
@@ -24,10 +25,14 @@ def check_solve_args(scenario, method, nodes):
         raise ValueError(f"nodes={nodes!r} must be an integer >= 2 (the number of intervals)")
     if not hasattr(scenario, "x_lower"):
         raise ValueError(f"scenario={scenario!r} is not a Scenario (see jaxdetumble.load_scenario)")
-    with jax.ensure_compile_time_eval():  # concrete bounds are checked under jit too
-        box_lo = jnp.concatenate([scenario.x_lower, scenario.u_lower])
-        box_hi = jnp.concatenate([scenario.x_upper, scenario.u_upper])
-        _nlp._check_final_condition(box_lo, box_hi)
+    bounds = (scenario.x_lower, scenario.u_lower, scenario.x_upper, scenario.u_upper)
+    if not _traced(bounds):  # numpy: cheap, and concrete bounds are checked under jit too
+        lo_x, lo_u, hi_x, hi_u = (np.asarray(b) for b in bounds)
+        _nlp._check_final_condition(np.concatenate([lo_x, lo_u]), np.concatenate([hi_x, hi_u]))
+
+
+def _traced(tree) -> bool:
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
 
 def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
@@ -42,7 +47,10 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     (:mod:`jaxdetumble.implicit`); NaN derivatives when the solve did not converge.
     """
     check_solve_args(scenario, method, nodes)
-    return _solve_differentiable(scenario, method, nodes, options or SolverOptions())
+    options = options or SolverOptions()
+    if not _traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
+        return _solve(scenario, method, nodes, options)[0]
+    return _solve_differentiable(scenario, method, nodes, options)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3))
@@ -63,7 +71,7 @@ def _solve_for_rule(scenario, method, nodes, options):
     """``_solve`` from inside the JVP rule. With concrete values, through the ahead-of-time
     path: a jitted call made while ``grad`` linearises misses jit's executable cache and would
     recompile the solver, while ``lower().compile()`` finds the executable already built."""
-    if any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(scenario)):
+    if _traced(scenario):
         return _solve(scenario, method, nodes, options)
     return _solve.lower(scenario, method, nodes, options).compile()(scenario)
 
