@@ -65,37 +65,68 @@ def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50, attitude: 
     if not isinstance(nodes, int) or isinstance(nodes, bool) or nodes < 2:
         raise ValueError(f"nodes={nodes!r} must be an integer >= 2 (the number of intervals)")
     tr = get_transcription(method, attitude) if isinstance(method, str) else method
-    form, n_x = tr.form, tr.state_dim
+    n_x = tr.state_dim
     _check_final_condition(*_box(scenario))
-    form.check(scenario)
-    box_lo, box_hi = _box(scenario, form)
-    x0 = form.initial_state(scenario)
+    tr.form.check(scenario)
+    box_lo, box_hi = _box(scenario, tr.form)
+    lo, hi, T_lo, T_hi = _bounds(scenario, tr, nodes)
+    width = 0.5 * (box_hi - box_lo)
+    scale = tr.scale(jnp.where(width > 0, width, 1.0))
+    free = scenario.T is None
+    T_scale = jnp.maximum(0.5 * (T_hi - T_lo), 0.5 * T_hi)
+    model = _model(scenario)
+    n_c = jax.eval_shape(lambda w: tr.interval(w, w, 1.0, model)[1], lo[0]).shape[0]
+    defect_scale = jnp.tile(scale[:n_x], n_c // n_x)
+    lo_s, hi_s = _scaled_bounds(lo, hi, scale)
+    nlp = NLP(tr, nodes, free, model, jnp.asarray(scenario.w1), lo_s, hi_s, scale,
+              T_lo / T_scale, T_hi / T_scale, T_scale, jnp.asarray(1.0), defect_scale,
+              tr.form.initial_state(scenario))
+    Z, zT = initial_guess(nlp, scenario)
+    cost0 = objective_unnormalised(nlp, Z, zT)
+    return dataclasses.replace(nlp, cost_scale=jnp.maximum(cost0, 1e-12))
+
+
+def with_parameters(nlp: NLP, scenario) -> NLP:
+    """``nlp`` with every value that depends on ``scenario`` recomputed from it (model, ``w1``,
+    bounds, boundary conditions, a fixed T) and the scales kept: the same NLP in the same
+    scaled variables, now a function of the scenario (differentiable; see ``implicit.py``)."""
+    lo, hi, T_lo, T_hi = _bounds(scenario, nlp.transcription, nlp.nodes)
+    lo_s, hi_s = _scaled_bounds(lo, hi, nlp.scale)
+    return dataclasses.replace(
+        nlp, model=_model(scenario), w1=jnp.asarray(scenario.w1), lower=lo_s, upper=hi_s,
+        T_lower=T_lo / nlp.T_scale, T_upper=T_hi / nlp.T_scale,
+        x0=nlp.transcription.form.initial_state(scenario))
+
+
+def _model(scenario) -> Model:
+    return Model(jnp.asarray(scenario.mass), jnp.asarray(scenario.inertia), jnp.asarray(scenario.w2),
+                 quaternions.from_euler(jnp.asarray(scenario.psi0)))
+
+
+def _bounds(scenario, tr: Transcription, nodes: int):
+    """Node bounds ``(lo, hi)`` (N + 1, b) in SI units, boundary conditions included
+    (``x_0 = x(t0)``, final velocities ``[v, psidot]`` or ``[v, omega]`` zero), and the bounds
+    of T (equal when T is fixed)."""
+    n_x = tr.state_dim
+    box_lo, box_hi = _box(scenario, tr.form)
+    x0 = tr.form.initial_state(scenario)
     lo = jnp.broadcast_to(box_lo, (nodes + 1, box_lo.size))
     hi = jnp.broadcast_to(box_hi, (nodes + 1, box_hi.size))
     lo, hi = lo.at[0, :n_x].set(x0), hi.at[0, :n_x].set(x0)
     final = jnp.arange(n_x - 6, n_x)  # [v, psidot] or [v, omega]
     lo, hi = lo.at[-1, final].set(0.0), hi.at[-1, final].set(0.0)
     lo, hi = tr.node_bounds(box_lo, box_hi, lo, hi)
-    width = 0.5 * (box_hi - box_lo)
-    scale = tr.scale(jnp.where(width > 0, width, 1.0))
-    free = scenario.T is None
-    if free:
+    if scenario.T is None:
         T_lo, T_hi = scenario.T_bounds[0], scenario.T_bounds[1]
     else:
         T_lo = T_hi = jnp.asarray(scenario.T, jnp.float64)
-    T_scale = jnp.maximum(0.5 * (T_hi - T_lo), 0.5 * T_hi)
-    model = Model(jnp.asarray(scenario.mass), jnp.asarray(scenario.inertia), jnp.asarray(scenario.w2),
-                  quaternions.from_euler(jnp.asarray(scenario.psi0)))
-    n_c = jax.eval_shape(lambda w: tr.interval(w, w, 1.0, model)[1], lo[0]).shape[0]
-    defect_scale = jnp.tile(scale[:n_x], n_c // n_x)
+    return lo, hi, T_lo, T_hi
+
+
+def _scaled_bounds(lo, hi, scale):
     # Fixed variables (lower == upper) must stay exactly fixed after scaling, whatever XLA fuses.
     lo_s = lo / scale[None]
-    hi_s = jnp.where(hi == lo, lo_s, hi / scale[None])
-    nlp = NLP(tr, nodes, free, model, jnp.asarray(scenario.w1), lo_s, hi_s, scale,
-              T_lo / T_scale, T_hi / T_scale, T_scale, jnp.asarray(1.0), defect_scale, x0)
-    Z, zT = initial_guess(nlp, scenario)
-    cost0 = objective_unnormalised(nlp, Z, zT)
-    return dataclasses.replace(nlp, cost_scale=jnp.maximum(cost0, 1e-12))
+    return lo_s, jnp.where(hi == lo, lo_s, hi / scale[None])
 
 
 def _check_final_condition(box_lo, box_hi):

@@ -193,10 +193,11 @@ def _is_traced(value) -> bool:
 
 
 def _as_float64(field, value):
-    if _is_traced(value):
-        return value
+    if _is_traced(value):  # a traced conversion (e.g. a weakly typed tracer under grad)
+        return value if value.dtype == jnp.float64 and not value.weak_type else value.astype(jnp.float64)
     try:
-        return jnp.asarray(value, dtype=jnp.float64)
+        with jax.ensure_compile_time_eval():  # a concrete value stays concrete under jit
+            return jnp.asarray(value, dtype=jnp.float64)
     except (TypeError, ValueError) as e:
         raise ValueError(f"{field}: cannot convert {value!r} to a float64 array ({e})") from None
 
@@ -214,6 +215,12 @@ def _concrete(s, *fields):
 
 
 def _validate(s: Scenario) -> None:
+    # Concrete values are checked even while a jit traces (grad or jit of a replace).
+    with jax.ensure_compile_time_eval():
+        _validate_concrete(s)
+
+
+def _validate_concrete(s: Scenario) -> None:
     for field, shape in _SHAPES.items():
         value = getattr(s, field)
         if value is None or _is_traced(value):

@@ -34,7 +34,10 @@ class Transcription:
     A node block starts with the node's state and control ``[x_k, u_k (6)]``, the state in the
     attitude ``form`` (:mod:`jaxdetumble.attitude`: 12 entries for Euler angles, 13 for a
     quaternion); a transcription may append extra variables (Hermite-Simpson: the interval's
-    midpoint), which :attr:`block_size` counts.
+    midpoint), which :attr:`block_size` counts. :attr:`own_defects`: how many leading defects of
+    interval k constrain block k's own extra variables (Hermite-Simpson: the midpoint defects);
+    the others determine block k + 1. The implicit derivatives (:mod:`jaxdetumble.implicit`)
+    order their KKT system by it.
     """
 
     name: str = "base"
@@ -52,6 +55,10 @@ class Transcription:
     @property
     def block_size(self) -> int:
         return self.node_dim
+
+    @property
+    def own_defects(self) -> int:
+        return 0
 
     def xdot(self, model: Model, x, u):
         """The state derivative in this transcription's attitude form."""

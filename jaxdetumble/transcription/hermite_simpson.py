@@ -27,6 +27,11 @@ class HermiteSimpson(Transcription):
     def block_size(self) -> int:
         return 2 * self.node_dim
 
+    @property
+    def own_defects(self) -> int:
+        """The midpoint defects, solved for block k's midpoint."""
+        return self.state_dim
+
     def interval(self, wk, wk1, h, model: Model):
         n, s = self.node_dim, self.state_dim
         xk, uk, xm, um = wk[:s], wk[s:n], wk[n:n + s], wk[n + s:]
