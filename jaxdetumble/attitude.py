@@ -36,6 +36,7 @@ import numpy as np
 
 from jaxdetumble import dynamics, quaternion_dynamics as qd, quaternions
 from jaxdetumble.rotations import rate_matrix, rate_matrix_dot, rotation_matrix
+from jaxdetumble.scenario import traced
 
 # |q| = 1 keeps every quaternion component in [-1, 1]; this box only keeps the log barrier
 # finite and is never active.
@@ -59,10 +60,6 @@ def _euler_torque(R, omega, omegadot, inertia):
     """tau = I_w omegadot + omega x I_w omega (inverse of Euler's equation)."""
     I_w = R @ inertia @ R.T
     return I_w @ omegadot + jnp.cross(omega, I_w @ omega)
-
-
-def _concrete(*values):
-    return not any(isinstance(v, jax.core.Tracer) for v in values)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +86,7 @@ class EulerAttitude:
         """ValueError for a scenario this form cannot represent."""
         theta = scenario.max_rotation_angle
         if theta is not None:
-            shown = float(theta) if _concrete(theta) and np.ndim(theta) == 0 else theta
+            shown = float(theta) if not traced(theta) and np.ndim(theta) == 0 else theta
             raise ValueError(
                 f"max_rotation_angle={shown!r} bounds the rotation angle from the initial attitude, "
                 "which the Euler-angle form (attitude='euler') cannot represent: its attitude bounds "
@@ -156,7 +153,7 @@ class QuaternionAttitude:
     def check(self, scenario):
         """omega0 must lie inside the rate bounds, which this form applies to omega."""
         omega0, lo, hi = scenario.omega0, scenario.x_lower, scenario.x_upper
-        if not _concrete(omega0, lo, hi):
+        if traced(omega0, lo, hi):
             return
         omega0, lo, hi = np.asarray(omega0), np.asarray(lo)[9:], np.asarray(hi)[9:]
         for i in np.flatnonzero((omega0 < lo) | (omega0 > hi)):

@@ -119,12 +119,10 @@ def disturbance(x, u):
 def disturbance_jacobian(x, u):
     """d F_dis / d[x, u] (6, n + 6) of eq. 12 (bilinear in p and f) for a state x (n,) that
     starts with p (any attitude form)."""
-    p, f = x[P], u[:3]
+    p, f, n = x[P], u[:3], x.shape[0]
     eye = jnp.eye(3, dtype=x.dtype)
-    J = jnp.zeros((6, x.shape[0] + 6), x.dtype).at[3:, 0:3].set(skew(f))
-    n = x.shape[0]
-    J = J.at[:3, n:n + 3].set(-eye).at[3:, n:n + 3].set(-skew(p)).at[3:, n + 3:].set(-eye)
-    return J
+    J = jnp.zeros((6, n + 6), x.dtype).at[3:, 0:3].set(skew(f))
+    return J.at[:3, n:n + 3].set(-eye).at[3:, n:n + 3].set(-skew(p)).at[3:, n + 3:].set(-eye)
 
 
 def wrench_map(r):

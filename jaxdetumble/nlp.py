@@ -24,6 +24,7 @@ import jax.numpy as jnp
 
 from jaxdetumble import quaternions
 from jaxdetumble.dynamics import PSIDOT, V, world_inertia
+from jaxdetumble.scenario import traced
 from jaxdetumble.transcription import Model, Transcription, get_transcription
 
 
@@ -131,7 +132,7 @@ def _scaled_bounds(lo, hi, scale):
 
 def _check_final_condition(box_lo, box_hi):
     """v(T) = 0 and psidot(T) = 0 must lie inside the velocity bounds (when values are concrete)."""
-    if isinstance(box_lo, jax.core.Tracer) or isinstance(box_hi, jax.core.Tracer):
+    if traced(box_lo, box_hi):
         return
     names = ["x_lower", "x_upper"]
     for i in list(range(V.start, V.stop)) + list(range(PSIDOT.start, PSIDOT.stop)):

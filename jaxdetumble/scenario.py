@@ -188,12 +188,14 @@ def load_scenario(name_or_path: str | os.PathLike) -> Scenario:
 # Conversion and validation.
 
 
-def _is_traced(value) -> bool:
-    return isinstance(value, jax.core.Tracer)
+def traced(*trees) -> bool:
+    """Whether any leaf of ``trees`` is a JAX tracer (inside ``jit``, ``vmap`` or a derivative):
+    the checks of concrete values skip those."""
+    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(trees))
 
 
 def _as_float64(field, value):
-    if _is_traced(value):  # a traced conversion (e.g. a weakly typed tracer under grad)
+    if traced(value):  # a traced conversion (e.g. a weakly typed tracer under grad)
         return value if value.dtype == jnp.float64 and not value.weak_type else value.astype(jnp.float64)
     try:
         with jax.ensure_compile_time_eval():  # a concrete value stays concrete under jit
@@ -209,7 +211,7 @@ def _fmt(a) -> str:
 def _concrete(s, *fields):
     """The fields as numpy arrays, or None if any of them is traced."""
     values = [getattr(s, f) for f in fields]
-    if any(_is_traced(v) for v in values):
+    if traced(*values):
         return None
     return [np.asarray(v) for v in values]
 
@@ -223,7 +225,7 @@ def _validate(s: Scenario) -> None:
 def _validate_concrete(s: Scenario) -> None:
     for field, shape in _SHAPES.items():
         value = getattr(s, field)
-        if value is None or _is_traced(value):
+        if value is None or traced(value):
             continue
         a = np.asarray(value)
         if a.shape != shape:

@@ -12,6 +12,7 @@ import numpy as np
 from jaxdetumble import implicit as _implicit
 from jaxdetumble import nlp as _nlp
 from jaxdetumble.dynamics import disturbance
+from jaxdetumble.scenario import traced
 from jaxdetumble.solution import Solution, SolveStats
 from jaxdetumble.solver import SolverOptions, run
 from jaxdetumble.status import Status
@@ -27,14 +28,10 @@ def check_solve_args(scenario, method, nodes, attitude="euler"):
     if not hasattr(scenario, "x_lower"):
         raise ValueError(f"scenario={scenario!r} is not a Scenario (see jaxdetumble.load_scenario)")
     bounds = (scenario.x_lower, scenario.u_lower, scenario.x_upper, scenario.u_upper)
-    if not _traced(bounds):  # numpy: cheap, and concrete bounds are checked under jit too
+    if not traced(bounds):  # numpy: cheap, and concrete bounds are checked under jit too
         lo_x, lo_u, hi_x, hi_u = (np.asarray(b) for b in bounds)
         _nlp._check_final_condition(np.concatenate([lo_x, lo_u]), np.concatenate([hi_x, hi_u]))
     tr.form.check(scenario)
-
-
-def _traced(tree) -> bool:
-    return any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree.leaves(tree))
 
 
 def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
@@ -52,7 +49,7 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     """
     check_solve_args(scenario, method, nodes, attitude)
     options = options or SolverOptions()
-    if not _traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
+    if not traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
         return _solve(scenario, method, nodes, options, attitude)[0]
     return _solve_differentiable(scenario, method, nodes, options, attitude)
 
@@ -75,7 +72,7 @@ def _solve_for_rule(scenario, method, nodes, options, attitude):
     """``_solve`` from inside the JVP rule. With concrete values, through the ahead-of-time
     path: a jitted call made while ``grad`` linearises misses jit's executable cache and would
     recompile the solver, while ``lower().compile()`` finds the executable already built."""
-    if _traced(scenario):
+    if traced(scenario):
         return _solve(scenario, method, nodes, options, attitude)
     return _solve.lower(scenario, method, nodes, options, attitude).compile()(scenario)
 
