@@ -157,6 +157,11 @@ def main(argv=None):
     t_compile = time.perf_counter() - t0
     t_solve = _timed(lambda: study.J(0.0))
     t_grad = _timed(lambda: study.J_and_grad(0.0))
+    states = lambda p: jd.solve(sc.replace(p0=p), nodes=args.nodes).states  # noqa: E731
+    jax.block_until_ready(jax.jvp(states, (sc.p0,), (sc.p0,)))
+    t_jvp = _timed(lambda: jax.block_until_ready(jax.jvp(states, (sc.p0,), (sc.p0,))))
+    jax.block_until_ready(jax.jacfwd(states)(sc.p0))
+    t_jac = _timed(lambda: jax.block_until_ready(jax.jacfwd(states)(sc.p0)))
 
     sol, sens = sensitivities(study, sc)
     study.solves = study.grads = 0
@@ -178,8 +183,10 @@ def main(argv=None):
         "",
         "- machine: 2-core CPU (this box)" + _load(),
         f"- command: `{shlex.join(['python', '-m', 'benchmarks.design_study', *(argv if argv is not None else sys.argv[1:])])}`",
-        f"- compile (solve + gradient) {t_compile:.1f} s; warm solve {1e3 * t_solve:.0f} ms, "
-        f"warm value-and-gradient {1e3 * t_grad:.0f} ms",
+        f"- compile (solve + gradient) {t_compile:.1f} s; warm: solve {1e3 * t_solve:.0f} ms, "
+        f"value and gradient of J(phi) (reverse mode) {1e3 * t_grad:.0f} ms, states and their "
+        f"jvp along one p0 direction {1e3 * t_jvp:.0f} ms, states and their jacfwd w.r.t. p0 "
+        f"(3 columns) {1e3 * t_jac:.0f} ms",
         "",
         "Sensitivities at the paper optimum (implicit differentiation against central differences "
         "of re-solves, steps 1e-5 m and 1e-4 s):",
