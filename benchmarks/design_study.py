@@ -155,13 +155,18 @@ def main(argv=None):
     study.solve(sc)
     study.J_and_grad(0.0)  # compile
     t_compile = time.perf_counter() - t0
-    t_solve = _timed(lambda: study.J(0.0))
-    t_grad = _timed(lambda: study.J_and_grad(0.0))
+    t_solve = _timed(lambda: jax.block_until_ready(jd.solve(sc, nodes=args.nodes)))
+    cost = lambda m: jd.solve(sc.replace(mass=m), nodes=args.nodes).cost  # noqa: E731
     states = lambda p: jd.solve(sc.replace(p0=p), nodes=args.nodes).states  # noqa: E731
-    jax.block_until_ready(jax.jvp(states, (sc.p0,), (sc.p0,)))
-    t_jvp = _timed(lambda: jax.block_until_ready(jax.jvp(states, (sc.p0,), (sc.p0,))))
-    jax.block_until_ready(jax.jacfwd(states)(sc.p0))
-    t_jac = _timed(lambda: jax.block_until_ready(jax.jacfwd(states)(sc.p0)))
+    m = jnp.asarray(sc.mass)
+    jitted = jax.jit(jax.value_and_grad(cost))
+    timings = {
+        "jit(value_and_grad) of J w.r.t. mass": lambda: jitted(m),
+        "value_and_grad (eager)": lambda: jax.value_and_grad(cost)(m),
+        "jvp of the states along one p0 direction (eager)": lambda: jax.jvp(states, (sc.p0,), (sc.p0,)),
+        "jacfwd of the states w.r.t. p0, 3 columns (eager)": lambda: jax.jacfwd(states)(sc.p0),
+    }
+    timings = {k: _timed(lambda fn=fn: jax.block_until_ready(fn())) for k, fn in timings.items()}
 
     sol, sens = sensitivities(study, sc)
     study.solves = study.grads = 0
@@ -183,10 +188,9 @@ def main(argv=None):
         "",
         "- machine: 2-core CPU (this box)" + _load(),
         f"- command: `{shlex.join(['python', '-m', 'benchmarks.design_study', *(argv if argv is not None else sys.argv[1:])])}`",
-        f"- compile (solve + gradient) {t_compile:.1f} s; warm: solve {1e3 * t_solve:.0f} ms, "
-        f"value and gradient of J(phi) (reverse mode) {1e3 * t_grad:.0f} ms, states and their "
-        f"jvp along one p0 direction {1e3 * t_jvp:.0f} ms, states and their jacfwd w.r.t. p0 "
-        f"(3 columns) {1e3 * t_jac:.0f} ms",
+        f"- compile (solve + gradient) {t_compile:.1f} s; warm (median of 7), each including its "
+        f"solve: solve {1e3 * t_solve:.0f} ms; "
+        + "; ".join(f"{k} {1e3 * v:.0f} ms" for k, v in timings.items()),
         "",
         "Sensitivities at the paper optimum (implicit differentiation against central differences "
         "of re-solves, steps 1e-5 m and 1e-4 s):",
@@ -239,7 +243,9 @@ def main(argv=None):
     emit("\n".join(out), args.results)
 
 
-def _timed(fn, repeats=5):
+def _timed(fn, repeats=7):
+    """Median wall time of ``repeats`` calls after a first (compiling) one."""
+    fn()
     times = []
     for _ in range(repeats):
         t = time.perf_counter()
