@@ -16,7 +16,8 @@ target's momentum costs the base. Scenario "paper" (``w1 = 0``: the cost is the 
 
 Usage::
 
-    python -m benchmarks.design_study [--nodes 50] [--sweep-step 5] [--steps 8] [--results benchmarks/RESULTS.md]
+    python -m benchmarks.design_study [--nodes 50] [--sweep-step 5] [--steps 8] \\
+        [--results benchmarks/RESULTS.md]
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ def sensitivities(study, sc):
     for i, axis in enumerate("xyz"):
         e = np.eye(3)[i]
         make = lambda h, e=e: sc.replace(p0=sc.p0 + h * e)  # noqa: E731
-        rows.append((f"dJ/dp0_{axis} (N^2 s / m)", float(cost_p0[i]), fd(make, 1e-5, lambda s: float(s.cost))))
+        rows.append((f"dJ/dp0_{axis} (N^2 s / m)", float(cost_p0[i]),
+                     fd(make, 1e-5, lambda s: float(s.cost))))
         rows.append((f"d max|tau_dis| / dp0_{axis} (N)", float(peak_p0[i]),
                      fd(make, 1e-5, lambda s: float(s.peak_torque))))
     rows.append(("dJ/dT (N^2)", float(cost_T),
@@ -147,6 +149,7 @@ def main(argv=None):
     ap.add_argument("--sweep-step", type=float, default=5.0, help="sweep spacing in degrees")
     ap.add_argument("--steps", type=int, default=8, help="at most this many gradient steps")
     ap.add_argument("--results", default=None, help="append the tables to this markdown file")
+    argv = sys.argv[1:] if argv is None else argv
     args = ap.parse_args(argv)
 
     sc = jd.load_scenario("paper")
@@ -187,7 +190,7 @@ def main(argv=None):
         f"{datetime.datetime.now().isoformat(timespec='seconds')}",
         "",
         "- machine: 2-core CPU (this box)" + _load(),
-        f"- command: `{shlex.join(['python', '-m', 'benchmarks.design_study', *(argv if argv is not None else sys.argv[1:])])}`",
+        f"- command: `{shlex.join(['python', '-m', 'benchmarks.design_study', *argv])}`",
         f"- compile (solve + gradient) {t_compile:.1f} s; warm (median of 7), each including its "
         f"solve: solve {1e3 * t_solve:.0f} ms; "
         + "; ".join(f"{k} {1e3 * v:.0f} ms" for k, v in timings.items()),
@@ -236,8 +239,9 @@ def main(argv=None):
         f"N m s, against {angular_momentum(sc, 0.0)[2]:.3f} at phi = 0).",
         f"- the paper's hold (phi = 0): J = {float(sol.cost):.4f} N^2 s, peak base torque "
         f"{float(sol.peak_torque):.4f} N m, peak force {float(sol.peak_force):.4f} N; at the "
-        f"descent's phi: J = {float(sol_gd.cost):.4f} ({100 * (1 - float(sol_gd.cost) / float(sol.cost)):.1f} % "
-        f"less), peak torque {float(sol_gd.peak_torque):.4f} N m, peak force {float(sol_gd.peak_force):.4f} N.",
+        f"descent's phi: J = {float(sol_gd.cost):.4f} "
+        f"({100 * (1 - float(sol_gd.cost) / float(sol.cost)):.1f} % less), peak torque "
+        f"{float(sol_gd.peak_torque):.4f} N m, peak force {float(sol_gd.peak_force):.4f} N.",
         "",
     ]
     emit("\n".join(out), args.results)

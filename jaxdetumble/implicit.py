@@ -22,9 +22,9 @@ a scaling is a change of variables, so the optimum in SI units does not depend o
 
 :func:`implicit_point` is the identity on the solver's point with a ``custom_jvp`` rule: the
 solver loop is never differentiated, forward mode is one KKT solve per tangent, reverse mode
-its transpose (JAX transposes the rule). The KKT matrix is assembled dense and LU-factorised:
-``((N + 1) b + 1 + N n_c)^2`` entries, about 1500 for trapezoidal N = 50. A solve that did not
-converge gives NaN tangents.
+its transpose (JAX transposes the rule). The KKT matrix is block tridiagonal with a border for
+T (:func:`kkt_blocks`) and is factorised by :mod:`jaxdetumble.banded_lu` in O(N). A solve that
+did not converge gives NaN tangents.
 """
 
 from __future__ import annotations
@@ -62,10 +62,12 @@ def kkt_point(nlp: NLP, state) -> tuple[Point, ActiveSet]:
     :class:`~jaxdetumble.solver.SolverState`."""
     _, c = scaled_residuals(nlp, state.Z.z, state.T.z)
     point = Point(state.Z.z, state.T.z, state.lam + state.rho * c, state.Z.zl - state.Z.zu)
-    return point, ActiveSet(*_held(state.Z, nlp.lower, nlp.upper), *_held(state.T, nlp.T_lower, nlp.T_upper))
+    held = (*_held(state.Z, nlp.lower, nlp.upper), *_held(state.T, nlp.T_lower, nlp.T_upper))
+    return point, ActiveSet(*held)
 
 
 def _held(box, lo, hi):
+    """Fixed, or on a strictly active bound: multiplier larger than the distance to it."""
     fixed = hi <= lo
     lower = fixed | ((box.zl > box.z - lo) & (box.zl >= box.zu))
     upper = ~lower & (box.zu > hi - box.z)
@@ -93,17 +95,13 @@ def _conditions(nlp: NLP, scenario, y):
 
 
 def _assemble(y, held: ActiveSet, g, bounds, c):
-    """``F`` from the parts :func:`_conditions` gives (or their tangents, ``y`` then zero)."""
+    """``F(y; theta)`` of the module docstring from the parts :func:`_conditions` gives (or
+    ``dF/dtheta`` from their tangents, with ``y`` zero)."""
     Z, zT, _ = y
     lo, hi, T_lo, T_hi = bounds
     FZ = jnp.where(held.lower, Z - lo, jnp.where(held.upper, Z - hi, g[0]))
     FT = jnp.where(held.T_lower, zT - T_lo, jnp.where(held.T_upper, zT - T_hi, g[1]))
     return FZ, FT, c
-
-
-def optimality(nlp: NLP, scenario, y, held: ActiveSet):
-    """``F(y; scenario)`` of the module docstring, ``y = (Z, zT, lam)``; ``nlp`` gives the scales."""
-    return _assemble(y, held, *_conditions(nlp, scenario, y))
 
 
 def interval_derivatives(nlp: NLP, y):
