@@ -36,7 +36,9 @@ class Solution:
     ``disturbance`` (n, 6) = ``F_dis`` (paper eq. 12), ``cost`` = ``w1 T + w2 int F_dis^T F_dis``.
     KKT in these units: ``grad cost + J_c^T multipliers - bound_multipliers = 0`` on
     ``[x_k, u_k]``. ``status`` is an int array (a :class:`Status` code); ``message`` reads it. Under ``vmap``
-    every field gets a leading batch axis and each element carries its own status.
+    every field gets a leading batch axis and each element carries its own status. The float
+    fields are differentiable with respect to the scenario (:mod:`jaxdetumble.implicit`); their
+    derivatives are NaN when the solve did not converge.
     """
 
     t: jax.Array
