@@ -215,3 +215,43 @@ def test_hermite_simpson_matches_finite_differences(paper):
     assert_jacobian_matches({k: np.asarray(J[k])[..., pick] for k in keys},
                             [fds[i] for i in pick], [names[i] for i in pick], p[jnp.array(pick)], values,
                             keys=keys)
+
+
+# --- the quaternion attitude form ----------------------------------------------------------------
+
+QUATERNION = ("mass", "inertia[0,0]", "p0[2]", "omega0[0]", "omega0[2]", "T", "x_upper[0]",
+              "max_rotation_angle")
+
+
+def with_quaternion_params(sc, p):
+    return sc.replace(mass=p[0], inertia=sc.inertia.at[0, 0].set(p[1]), p0=sc.p0.at[2].set(p[2]),
+                      omega0=sc.omega0.at[0].set(p[3]).at[2].set(p[4]), T=p[5],
+                      x_upper=sc.x_upper.at[0].set(p[6]), max_rotation_angle=p[7])
+
+
+def test_quaternion_form_matches_finite_differences(paper):
+    """attitude="quaternion" (13 states, its own dynamics and bound layout) with the rotation-angle
+    bound active: at N = 10 the free optimum turns the target by 0.323 rad; bounded at 0.24 rad
+    the bound q_w >= cos(theta / 2) holds at the end, next to the final p_y bound. Forward mode
+    against central differences of jaxdetumble's own quaternion re-solves (tight stationarity),
+    and reverse mode. (Near 0.29 rad the final p_y bound turns inactive, multiplier ~1e-6: a
+    degenerate active set whose central differences see the barrier, see README.)"""
+    sc = paper.replace(max_rotation_angle=0.24)
+    tight = jd.SolverOptions(stationarity_tol=1e-10)
+
+    def fun(q):
+        return outputs(jd.solve(with_quaternion_params(sc, q), nodes=N, options=tight,
+                                attitude="quaternion"))
+
+    p = jnp.r_[sc.mass, sc.inertia[0, 0], sc.p0[2], sc.omega0[0], sc.omega0[2], sc.T,
+               sc.x_upper[0], sc.max_rotation_angle]
+    J, values = jax.jacfwd(fun)(p), fun(p)
+    assert np.shape(values["states"]) == (N + 1, 12)  # the Euler display of the solved form
+    nu = np.abs(np.asarray(values["bound_multipliers"]))
+    assert nu.shape == (N + 1, 19) and nu[N, 3] > 1.0  # q_w bound of the last node: active
+    fds = central_differences(fun, p, QUATERNION)
+    assert_jacobian_matches(J, fds, QUATERNION, p, values)
+    # The bound binds: loosening it lowers the cost.
+    assert float(J["cost"][QUATERNION.index("max_rotation_angle")]) < -0.1
+    g = jax.grad(lambda q: fun(q)["cost"])(p)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(J["cost"]), rtol=1e-9, atol=1e-12)
