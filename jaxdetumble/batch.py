@@ -56,6 +56,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxdetumble import nlp as _nlp
 from jaxdetumble import solver as _solver
+from jaxdetumble.attitude import get_attitude
 from jaxdetumble.dynamics import STATE_DIM
 from jaxdetumble.rotations import rate_matrix
 from jaxdetumble.solution import Solution
@@ -221,20 +222,20 @@ def _set_fields(scenario, **fields):
 # Per-element functions (vmapped and sharded by BatchSolver).
 
 
-def _problem(scenario, method, nodes):
+def _problem(scenario, method, nodes, attitude):
     """The transcribed NLP (``build_nlp`` keeps fixed variables exactly fixed after scaling)."""
-    return _nlp.build_nlp(scenario, method, nodes)
+    return _nlp.build_nlp(scenario, method, nodes, attitude)
 
 
-def _prepare(scenario, method, nodes, opts):
-    problem = _problem(scenario, method, nodes)
+def _prepare(scenario, method, nodes, opts, attitude):
+    problem = _problem(scenario, method, nodes, attitude)
     Z0, zT0 = _nlp.initial_guess(problem, scenario)
     return problem, _solver.init(problem, Z0, zT0, opts)
 
 
-def _solve_one(scenario, method, nodes, opts) -> Solution:
+def _solve_one(scenario, method, nodes, opts, attitude) -> Solution:
     """:func:`jaxdetumble.solve` of one scenario (traced), with the bounds of :func:`_problem`."""
-    problem = _problem(scenario, method, nodes)
+    problem = _problem(scenario, method, nodes, attitude)
     Z0, zT0 = _nlp.initial_guess(problem, scenario)
     return solution_from_state(problem, scenario, _solver.run(problem, Z0, zT0, opts))
 
@@ -281,7 +282,8 @@ def _take_rows(tree, rows):
 
 
 class BatchSolver:
-    """Compiled batched solves for one (method, nodes, options, schedule, devices) choice.
+    """Compiled batched solves for one (method, nodes, options, attitude, schedule, devices)
+    choice.
 
     ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
     once all its problems are solved (ranges in order for "vmap" / "map"; in order of
@@ -291,10 +293,11 @@ class BatchSolver:
     """
 
     def __init__(self, method: str = "trapezoidal", nodes: int = 50,
-                 options: _solver.SolverOptions | None = None, *, schedule: str | None = None,
-                 chunk_size: int | None = None, width: int | None = None,
-                 devices: Sequence[jax.Device] | None = None, round_steps: int = 10,
-                 min_width: int | None = None):
+                 options: _solver.SolverOptions | None = None, *, attitude: str = "euler",
+                 schedule: str | None = None, chunk_size: int | None = None,
+                 width: int | None = None, devices: Sequence[jax.Device] | None = None,
+                 round_steps: int = 10, min_width: int | None = None):
+        get_attitude(attitude)  # ValueError naming an unknown attitude
         self.devices = list(devices) if devices is not None else jax.local_devices()
         on_cpu = self.devices[0].platform == "cpu"
         schedule = schedule or ("map" if on_cpu else "vmap")
@@ -305,7 +308,7 @@ class BatchSolver:
         for name, v in (("chunk_size", chunk_size), ("width", width), ("min_width", min_width)):
             if v is not None and (not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name}={v!r} must be a positive integer")
-        self.method, self.nodes = method, nodes
+        self.method, self.nodes, self.attitude = method, nodes, attitude
         self.options = options or _solver.SolverOptions()
         self.schedule = schedule
         self.n_devices = len(self.devices)
@@ -326,7 +329,7 @@ class BatchSolver:
         self.compile_seconds: dict[str, float] = {}  # compiles this solver did
         self.steps_executed = 0  # problem-steps computed in lock-step (incl. frozen / padding)
         self._used = {}  # program label -> compiled, for memory_analysis
-        self._settings = (method, nodes, self.options, schedule, self.width, round_steps,
+        self._settings = (method, nodes, self.options, attitude, schedule, self.width, round_steps,
                           tuple(self.devices))
         self._sharded = NamedSharding(self.mesh, PartitionSpec(_AXIS))
 
@@ -367,8 +370,8 @@ class BatchSolver:
         return self._compile("chunk", self._chunk_fn, scenarios)
 
     def _chunk_fn(self):
-        m, n, o, w = self.method, self.nodes, self.options, self.width
-        one = lambda s: _solve_one(s, m, n, o)  # noqa: E731
+        m, n, o, a, w = self.method, self.nodes, self.options, self.attitude, self.width
+        one = lambda s: _solve_one(s, m, n, o, a)  # noqa: E731
         if self.schedule == "vmap":
             return self._per_device(jax.vmap(one))
         return self._per_device(lambda s: lax.map(one, s, batch_size=w if w > 1 else None))
@@ -416,15 +419,15 @@ class BatchSolver:
 
     # -- the refill schedule ----------------------------------------------------------------
     def _refill_fns(self):
-        m, n, o, K = self.method, self.nodes, self.options, self.round_steps
+        m, n, o, a, K = self.method, self.nodes, self.options, self.attitude, self.round_steps
 
         def admit(problem, state, scen, new_scen, mask):
-            new_problem, new_state = jax.vmap(lambda s: _prepare(s, m, n, o))(new_scen)
+            new_problem, new_state = jax.vmap(lambda s: _prepare(s, m, n, o, a))(new_scen)
             return (_select_rows(mask, new_problem, problem), _select_rows(mask, new_state, state),
                     _select_rows(mask, new_scen, scen))
 
         def start(scen):
-            problem, state = jax.vmap(lambda s: _prepare(s, m, n, o))(scen)
+            problem, state = jax.vmap(lambda s: _prepare(s, m, n, o, a))(scen)
             return problem, state, scen
 
         def advance(problem, state):
@@ -530,15 +533,16 @@ class _PlainProgress:
 
 
 def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", nodes: int = 50,
-                options: _solver.SolverOptions | None = None, *, schedule: str | None = None,
-                chunk_size: int | None = None, width: int | None = None,
-                devices: Sequence[jax.Device] | None = None, round_steps: int = 10,
-                min_width: int | None = None, progress: bool = False,
+                options: _solver.SolverOptions | None = None, *, attitude: str = "euler",
+                schedule: str | None = None, chunk_size: int | None = None,
+                width: int | None = None, devices: Sequence[jax.Device] | None = None,
+                round_steps: int = 10, min_width: int | None = None, progress: bool = False,
                 solver: BatchSolver | None = None) -> BatchSolution:
     """Solve one detumbling problem per element; see the module docstring.
 
     ``initial_states`` (B, 12) ``[p, psi, v, psidot]`` (optional for a batched ``scenario``);
-    ``method``, ``nodes``, ``options`` as for :func:`jaxdetumble.solve`; ``schedule``,
+    ``method``, ``nodes``, ``options``, ``attitude`` as for :func:`jaxdetumble.solve` (the
+    initial states are z-y-x Euler angles and rates in either attitude form); ``schedule``,
     ``chunk_size``, ``width``, ``devices``, ``round_steps``, ``min_width`` choose how the batch
     runs (module docstring; default schedule "map" on the CPU, "vmap" elsewhere);
     ``progress`` shows a progress bar; ``solver`` reuses a :class:`BatchSolver` instead of the
@@ -547,13 +551,14 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
     problems = Problems(scenario, initial_states)
     if problems.size == 0:
         raise ValueError("the batch is empty (B = 0)")
-    check_solve_args(problems.element(0), method, nodes)
+    check_solve_args(problems.element(0), method, nodes, attitude)
     if solver is None:
-        solver = BatchSolver(method, nodes, options, schedule=schedule, chunk_size=chunk_size,
-                             width=width, devices=devices, round_steps=round_steps,
-                             min_width=min_width)
-    elif (solver.method, solver.nodes, solver.options) != (method, nodes, options or _solver.SolverOptions()):
-        raise ValueError("solver= was built for another method, nodes or options")
+        solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
+                             chunk_size=chunk_size, width=width, devices=devices,
+                             round_steps=round_steps, min_width=min_width)
+    elif ((solver.method, solver.nodes, solver.options, solver.attitude)
+          != (method, nodes, options or _solver.SolverOptions(), attitude)):
+        raise ValueError("solver= was built for another method, nodes, options or attitude")
     bar = progress_bar(problems.size, progress)
     try:
         parts = list(solver.solve(problems, [(0, problems.size)], bar))

@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdetumble.batch import SCHEDULES, BatchSolution, BatchSolver, Problems, progress_bar
+from jaxdetumble.solve import check_solve_args
 from jaxdetumble.dynamics import world_inertia
 from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
@@ -189,11 +190,11 @@ def _flat_columns(name, a) -> dict:
 # The study.
 
 
-def _config(scenario, seed, uncertainty, method, nodes, options, chunk_size, verify):
+def _config(scenario, seed, uncertainty, method, nodes, options, chunk_size, verify, attitude):
     leaves = {f: (None if getattr(scenario, f) is None else np.asarray(getattr(scenario, f)).tolist())
               for f in SCENARIO_FIELDS}
     return dict(version=STUDY_VERSION, scenario_name=scenario.name, scenario=leaves, seed=seed,
-                uncertainty=bool(uncertainty), method=method, nodes=nodes,
+                uncertainty=bool(uncertainty), method=method, nodes=nodes, attitude=attitude,
                 options=dataclasses.asdict(options), chunk_size=chunk_size, verify=bool(verify))
 
 
@@ -299,7 +300,7 @@ def _table(chunk: dict) -> dict:
 
 def run_study(scenario, n: int, seed: int = 0, *, out, uncertainty: bool = False,
               method: str = "trapezoidal", nodes: int = 50, options: SolverOptions | None = None,
-              verify: bool = False, chunk_size: int | None = None, schedule: str | None = None,
+              attitude: str = "euler", verify: bool = False, chunk_size: int | None = None, schedule: str | None = None,
               width: int | None = None, round_steps: int = 10, devices=None,
               progress: bool = False, overwrite: bool = False, process_index: int = 0,
               process_count: int = 1, write_report_files: bool = True) -> StudyResult | None:
@@ -311,12 +312,14 @@ def run_study(scenario, n: int, seed: int = 0, *, out, uncertainty: bool = False
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n={n!r} must be a positive integer")
     options = options or SolverOptions()
+    check_solve_args(scenario, method, nodes, attitude)  # ValueError before any work
     out = Path(out)
-    solver = BatchSolver(method, nodes, options, schedule=schedule, chunk_size=chunk_size,
-                         width=width, devices=devices, round_steps=round_steps)
+    solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
+                         chunk_size=chunk_size, width=width, devices=devices,
+                         round_steps=round_steps)
     chunk = solver.chunk_size
     verifier, verify_note = find_verifier() if verify else (None, None)
-    config = _config(scenario, seed, uncertainty, method, nodes, options, chunk, verify)
+    config = _config(scenario, seed, uncertainty, method, nodes, options, chunk, verify, attitude)
     if process_index == 0:
         _check_resume(out, config, overwrite)
     _barrier(process_count, "config")
@@ -450,7 +453,8 @@ def write_report(result: StudyResult) -> dict:
         f"- distribution: v0 uniform in |v0| <= 0.15 m/s, omega0 uniform in |omega0| <= 0.1 rad/s"
         f"{'; mass +-20 %, inertia moments +-20 % about random principal axes' if cfg['uncertainty'] else ''}"
         f"; seed {cfg['seed']}",
-        f"- solver: {cfg['method']}, N = {cfg['nodes']} intervals; devices: {result.devices}; "
+        f"- solver: {cfg['method']}, N = {cfg['nodes']} intervals, attitude "
+        f"{cfg.get('attitude', 'euler')}; devices: {result.devices}; "
         f"schedule: {result.schedule}",
         f"- this run: {result.n_solved_now} samples solved in {result.solve_seconds:.1f} s "
         f"(+ {result.compile_seconds:.1f} s compile)"
@@ -584,6 +588,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="montecarlo", help="output directory (default ./montecarlo)")
     parser.add_argument("--method", default="trapezoidal")
     parser.add_argument("--nodes", type=int, default=50, help="intervals N (default 50)")
+    parser.add_argument("--attitude", default="euler", choices=("euler", "quaternion"),
+                        help="attitude form of the transcription (default euler, the paper's)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="solver iteration limit (default: SolverOptions)")
     parser.add_argument("--schedule", choices=SCHEDULES, default=None,
@@ -647,7 +653,8 @@ def run(args) -> int:
               file=sys.stderr)
     res = run_study(
         scenario, args.n, args.seed, out=args.out, uncertainty=args.uncertainty,
-        method=args.method, nodes=args.nodes, options=options, verify=args.verify,
+        method=args.method, nodes=args.nodes, options=options, attitude=args.attitude,
+        verify=args.verify,
         chunk_size=args.chunk_size, schedule=args.schedule, width=args.width,
         round_steps=args.round_steps, devices=devices, progress=not args.no_progress,
         overwrite=args.overwrite, process_index=jax.process_index(),

@@ -37,6 +37,10 @@ def scenario():
 @pytest.fixture(scope="module")
 def batch(scenario):
     """Six samples of the default distribution; element NAN_ELEMENT has a NaN v0."""
+    return _samples_with_nan(scenario)
+
+
+def _samples_with_nan(scenario):
     b = sample_scenarios(scenario, B, seed=0, uncertainty=False)
     v0 = b.v0.at[NAN_ELEMENT, 1].set(jnp.nan)
     leaves, treedef = jax.tree_util.tree_flatten_with_path(b)
@@ -148,6 +152,28 @@ def test_nan_element_is_non_finite_and_alone(batched, singles):
 def test_schedules_agree(batch, singles, schedule, kw):
     bs = solve_batch(batch, nodes=N, schedule=schedule, **kw)
     _assert_same(bs, singles, schedule)
+
+
+def test_quaternion_batch_equals_one_at_a_time(scenario, batch):
+    """attitude="quaternion" with a (batched) rotation-angle bound: the batch (map schedule, two
+    chunks, the second padded) equals quaternion solves one by one, the NaN element alone; the
+    Euler form refuses the bound by name."""
+    bounded = _samples_with_nan(scenario.replace(max_rotation_angle=0.5))
+    bs = solve_batch(bounded, nodes=N, schedule="map", chunk_size=4, attitude="quaternion")
+    singles = [jd.solve(_element(bounded, i), "trapezoidal", N, attitude="quaternion")
+               for i in range(B)]
+    _assert_same(bs, singles, "quaternion")
+    assert bs[0].attitude == "quaternion"
+    ok = np.asarray(bs.converged)
+    assert ok.sum() == B - 1 and not ok[NAN_ELEMENT]
+    q = np.asarray(bs.quaternions)[ok]
+    np.testing.assert_allclose(q[:, 0], [[1, 0, 0, 0]] * (B - 1), atol=1e-12)  # from q0
+    assert q[..., 0].min() >= np.cos(0.25) - 1e-9  # the bound q_w >= cos(theta_max / 2)
+    assert q[..., 0].min() <= np.cos(0.25) + 1e-6  # ... binds in some element
+    with pytest.raises(ValueError, match="max_rotation_angle"):
+        solve_batch(bounded, nodes=N)
+    with pytest.raises(ValueError, match="attitude='quat'"):
+        solve_batch(batch, nodes=N, attitude="quat")
 
 
 def test_initial_states_override(scenario, batched):

@@ -2,6 +2,7 @@
 
 import csv
 import dataclasses
+import json
 import sys
 
 import numpy as np
@@ -69,6 +70,22 @@ def test_a_different_study_in_the_same_directory_is_refused(study, capsys):
     rc = cli.main(["montecarlo", "--n", "6", "--seed", "1", "--out", str(study)] + ARGS)
     assert rc == 2
     assert "differs in ['seed']" in capsys.readouterr().err
+
+
+def test_quaternion_study(tmp_path, scenario):
+    """--attitude quaternion reaches the solver (the report and study.json name it, the
+    quaternion solves of the samples are reproduced), and the Euler form refuses the study's
+    rotation-angle bound before any work."""
+    bounded = scenario.replace(max_rotation_angle=0.5)
+    res = montecarlo.run_study(bounded, 4, 0, out=tmp_path, nodes=N, chunk_size=4, schedule="map",
+                               attitude="quaternion")
+    assert json.loads((tmp_path / "study.json").read_text())["attitude"] == "quaternion"
+    assert "attitude quaternion" in (tmp_path / "report.md").read_text()
+    x0 = np.asarray(sample_initial_states(scenario, 4, 0))
+    ref = jd.solve_batch(bounded, x0, nodes=N, chunk_size=4, schedule="map", attitude="quaternion")
+    np.testing.assert_allclose(np.asarray(res.table["cost"], dtype=float), ref.cost, rtol=1e-12)
+    with pytest.raises(ValueError, match="max_rotation_angle"):  # the Euler form refuses it
+        montecarlo.run_study(bounded, 4, 0, out=tmp_path, nodes=N, chunk_size=4, schedule="map")
 
 
 def test_uncertainty_samples_the_target(tmp_path, scenario):
