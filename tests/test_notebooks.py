@@ -19,7 +19,6 @@ NOTEBOOK_DIR = ROOT / "notebooks"
 NOTEBOOKS = sorted(NOTEBOOK_DIR.glob("*.ipynb"))
 EXPECTED = ["01_paper_reproduction.ipynb", "02_monte_carlo.ipynb", "03_gradients.ipynb"]
 CELL_TIMEOUT_S = 600
-_WHILE_LOOP_GRAD = "Reverse-mode differentiation does not work for lax.while_loop"
 
 
 def test_the_notebooks_are_there():
@@ -39,28 +38,6 @@ def test_committed_without_outputs(path):
         assert "attachments" not in cell or not cell.attachments, f"{path.name}: cell {i} attachments"
 
 
-def solve_is_differentiable() -> tuple[bool, str]:
-    """Whether ``jax.grad`` goes through :func:`jaxdetumble.solve` (notebook 03 needs it).
-
-    Traced by ``eval_shape`` only (nothing is compiled). Only JAX's refusal to
-    reverse-differentiate the solver's ``while_loop`` counts as "not differentiable"; any other
-    error is a failure of the feature and is raised.
-    """
-    import jax
-
-    import jaxdetumble as jd
-
-    scenario = jd.load_scenario("paper")
-    try:
-        jax.eval_shape(jax.grad(lambda s: jd.solve(s, nodes=4).cost), scenario)
-    except ValueError as e:
-        if _WHILE_LOOP_GRAD in str(e):
-            return False, "jaxdetumble.solve is not differentiable in this checkout (jax.grad " \
-                          "refuses its while_loop); notebook 03 needs the implicit-gradient feature"
-        raise
-    return True, ""
-
-
 def run_notebook(path: Path, out: Path, monkeypatch) -> None:
     monkeypatch.setenv("JAXDETUMBLE_NB_SIZE", "small")
     monkeypatch.setenv("JAXDETUMBLE_NB_OUT", str(out))
@@ -75,8 +52,4 @@ def run_notebook(path: Path, out: Path, monkeypatch) -> None:
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
 def test_notebook_runs(path, tmp_path, monkeypatch):
-    if path.name == "03_gradients.ipynb":
-        ok, why = solve_is_differentiable()
-        if not ok:
-            pytest.skip(why)
     run_notebook(path, tmp_path, monkeypatch)
