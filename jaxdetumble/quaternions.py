@@ -1,4 +1,5 @@
-"""Quaternions for the singularity-free attitude form: product, rotation matrix, Euler angles.
+"""Quaternions: product, rotation matrix (both ways), Euler angles, rotation angle; used by the
+singularity-free attitude form and by the physics check.
 
 Conventions (stated once, used everywhere):
 - ``q = [w, x, y, z]``, scalar first, Hamilton product (``i j = k``).
@@ -36,6 +37,24 @@ def rotation_matrix(q):
         [s * (x * y + w * z), 1.0 - s * (x * x + z * z), s * (y * z - w * x)],
         [s * (x * z - w * y), s * (y * z + w * x), 1.0 - s * (x * x + y * y)],
     ])
+
+
+def from_rotation_matrix(R):
+    """The unit quaternion of a rotation matrix, with ``w >= 0`` (Shepperd's method,
+    branch-free: the best-conditioned of four candidates)."""
+    tr = jnp.trace(R)
+    cands = jnp.stack([
+        jnp.stack([1.0 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]),
+        jnp.stack([R[2, 1] - R[1, 2], 1.0 + 2 * R[0, 0] - tr, R[0, 1] + R[1, 0],
+                   R[0, 2] + R[2, 0]]),
+        jnp.stack([R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1.0 + 2 * R[1, 1] - tr,
+                   R[1, 2] + R[2, 1]]),
+        jnp.stack([R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1],
+                   1.0 + 2 * R[2, 2] - tr]),
+    ])
+    q = cands[jnp.argmax(jnp.stack([tr, R[0, 0], R[1, 1], R[2, 2]]))]
+    q = q / jnp.linalg.norm(q)
+    return jnp.where(q[0] < 0, -q, q)
 
 
 def from_axis_angle(axis, angle):

@@ -80,10 +80,11 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-from jaxdetumble import mjcf
+from jaxdetumble import mjcf, quaternions
 from jaxdetumble.mjcf import ModelOptions
 from jaxdetumble.robot.arm_motion import ArmMotion, plan_arm_motion, plan_arm_motion_arrays
-from jaxdetumble.robot.kinematics import axis_rotation, forward_kinematics, manipulator_jacobian
+from jaxdetumble.robot.inverse_dynamics import arm_inverse_dynamics
+from jaxdetumble.robot.kinematics import forward_kinematics, manipulator_jacobian
 from jaxdetumble.robot.model import RobotModel, paper_robot
 from jaxdetumble.robot.target_motion import hermite
 from jaxdetumble.status import describe_flags
@@ -304,82 +305,9 @@ def _interp_nodes(t_fine, t, values):
 def _with_grasp(mx, lay: Layout, grasp):
     """The model with the grasp sites of this plan (traced, so one model serves a batch)."""
     ids = jnp.array(lay.grasp_site)
-    quat = jax.vmap(_mat2quat)(grasp.rot)
+    quat = jax.vmap(quaternions.from_rotation_matrix)(grasp.rot)
     return mx.replace(site_pos=mx.site_pos.at[ids].set(grasp.r),
                       site_quat=mx.site_quat.at[ids].set(quat))
-
-
-def _mat2quat(R):
-    """Unit quaternion (w, x, y, z) of a rotation matrix (Shepperd's method, branch-free)."""
-    tr = jnp.trace(R)
-    cands = jnp.stack([
-        jnp.stack([1.0 + tr, R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]]),
-        jnp.stack([R[2, 1] - R[1, 2], 1.0 + 2 * R[0, 0] - tr, R[0, 1] + R[1, 0],
-                   R[0, 2] + R[2, 0]]),
-        jnp.stack([R[0, 2] - R[2, 0], R[0, 1] + R[1, 0], 1.0 + 2 * R[1, 1] - tr,
-                   R[1, 2] + R[2, 1]]),
-        jnp.stack([R[1, 0] - R[0, 1], R[0, 2] + R[2, 0], R[1, 2] + R[2, 1],
-                   1.0 + 2 * R[2, 2] - tr]),
-    ])
-    q = cands[jnp.argmax(jnp.stack([tr, R[0, 0], R[1, 1], R[2, 2]]))]
-    q = q / jnp.linalg.norm(q)
-    return jnp.where(q[0] < 0, -q, q)
-
-
-def _quat_to_mat(q):
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    return jnp.stack([
-        jnp.stack([1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)], -1),
-        jnp.stack([2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)], -1),
-        jnp.stack([2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)], -1),
-    ], -2)
-
-
-def arm_inverse_dynamics(robot: RobotModel, q, qdot, qddot, wrench):
-    """Joint torques (2, 7) that move both arms (base at rest at the origin) with ``q, qdot,
-    qddot`` (2, 7) while each applies ``wrench`` (2, 6) = ``[f; tau about the TCP]`` to the
-    target: ``M(q) qddot + c(q, qdot) + J_m^T F`` by the recursive Newton-Euler algorithm in the
-    world frame (links as in :mod:`jaxdetumble.robot.model`; no gravity)."""
-
-    def one_arm(mount_pos, mount_rot, q, qd, qdd, F):
-        def forward(carry, xs):
-            p, R, w, dw, a = carry  # parent origin, orientation, ang. vel./acc., origin accel.
-            body_pos, body_rot, axis, com, mass, inertia, q_i, qd_i, qdd_i = xs
-            lever = R @ body_pos
-            a = a + jnp.cross(dw, lever) + jnp.cross(w, jnp.cross(w, lever))
-            p = p + lever
-            R = R @ body_rot
-            z = R @ axis
-            R = R @ axis_rotation(axis, q_i)
-            dw = dw + z * qdd_i + jnp.cross(w, z * qd_i)
-            w = w + z * qd_i
-            c = R @ com
-            a_c = a + jnp.cross(dw, c) + jnp.cross(w, jnp.cross(w, c))
-            I_w = R @ inertia @ R.T
-            force = mass * a_c
-            torque = I_w @ dw + jnp.cross(w, I_w @ w) + jnp.cross(c, force)  # about p
-            return (p, R, w, dw, a), (p, z, force, torque)
-
-        zero = jnp.zeros(3, dtype=q.dtype)
-        (p7, R7, *_), (p, z, force, torque) = jax.lax.scan(
-            forward, (mount_pos, mount_rot, zero, zero, zero),
-            (robot.body_pos, robot.body_rot, robot.joint_axis, robot.link_com, robot.link_mass,
-             robot.link_inertia, q, qd, qdd))
-        tcp = p7 + R7 @ (robot.flange_pos + robot.tool_pos)
-        p_next = jnp.concatenate([p[1:], tcp[None]])
-
-        def backward(carry, xs):
-            f, n = carry  # force and torque (about the child's origin) the child link needs
-            p_i, p_child, z_i, force, torque = xs
-            n = torque + n + jnp.cross(p_child - p_i, f)
-            f = force + f
-            return (f, n), z_i @ n
-
-        _, tau = jax.lax.scan(backward, (F[:3], F[3:]), (p, p_next, z, force, torque),
-                              reverse=True)
-        return tau
-
-    return jax.vmap(one_arm)(robot.mount_pos, robot.mount_rot, q, qdot, qddot, wrench)
 
 
 def reference(robot: RobotModel, lay: Layout, nq: int, nv: int, motion: ArmMotion) -> Reference:
@@ -405,7 +333,7 @@ def reference(robot: RobotModel, lay: Layout, nq: int, nv: int, motion: ArmMotio
     tq, tv = lay.target_qpos, lay.target_dof
     dtype = t_fine.dtype
     qpos0 = jnp.zeros(nq, dtype).at[arm_q].set(motion.q_fine[0].reshape(-1))
-    qpos0 = qpos0.at[tq:tq + 3].set(p_t[0]).at[tq + 3:tq + 7].set(_mat2quat(R_t[0]))
+    qpos0 = qpos0.at[tq:tq + 3].set(p_t[0]).at[tq + 3:tq + 7].set(quaternions.from_rotation_matrix(R_t[0]))
     if lay.base_qpos >= 0:
         qpos0 = qpos0.at[lay.base_qpos + 3].set(1.0)
     qvel0 = jnp.zeros(nv, dtype).at[arm_v].set(motion.qdot_fine[0].reshape(-1))
@@ -604,7 +532,7 @@ def _finish(recs: Record, peak: Peak, ref: Reference, motion: ArmMotion, dt, n_i
 
     final_ratio = jnp.stack([ratio(twist[:, :3]), ratio(twist[:, 3:])])
     # relative to the base frame at the end
-    R_b = jax.vmap(_quat_to_mat)(recs.base_pose[:, 3:])
+    R_b = jax.vmap(quaternions.rotation_matrix)(recs.base_pose[:, 3:])
     p_b, v_b, w_b = recs.base_pose[:, :3], recs.base_twist[:, :3], recs.base_twist[:, 3:]
     v_rel = jnp.einsum("nji,nj->ni", R_b, twist[:, :3] - v_b - jnp.cross(w_b, recs.target_pos
                                                                            - p_b))

@@ -95,6 +95,11 @@ def test_quaternion_algebra():
         np.testing.assert_allclose(quaternions.multiply(a, b), quat_mul(a, b), atol=1e-14)
         angle = np.arccos(np.clip((np.trace(np.asarray(R)) - 1) / 2, -1, 1))
         np.testing.assert_allclose(quaternions.rotation_angle(-3.0 * q), angle, atol=1e-7)
+        # Matrix -> quaternion: the same rotation, w >= 0 (q up to sign).
+        qR = quaternions.from_rotation_matrix(R)
+        np.testing.assert_allclose(quaternions.rotation_matrix(qR), R, atol=1e-14)
+        np.testing.assert_allclose(qR, np.sign(q[0]) * q if q[0] != 0 else qR, atol=1e-14)
+        assert qR[0] >= 0 and abs(np.linalg.norm(qR) - 1) < 1e-15
     psi = jnp.array([0.4, -0.3, 1.1])
     np.testing.assert_allclose(quaternions.euler_from_matrix(rotation_matrix(psi)), psi, atol=1e-14)
 

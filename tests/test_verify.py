@@ -24,11 +24,11 @@ from jaxdetumble.dynamics import disturbance, state_derivative
 from jaxdetumble.robot import forward_kinematics, paper_robot, plan_arm_motion
 from jaxdetumble.rotations import rate_matrix_inv
 from jaxdetumble.scenario import load_scenario
+from jaxdetumble.robot.inverse_dynamics import arm_inverse_dynamics
 from jaxdetumble.verify import (
     VerifyOptions,
     VerifyReport,
     VerifyStatus,
-    arm_inverse_dynamics,
     prepare,
     rollout_inputs,
     verify,
