@@ -19,6 +19,10 @@ with ``l == u`` and are simply held fixed).
   ``hessian="exact"``, the exact Hessian of Phi: plus the constraint curvature
   ``(lam + rho c)^T d2c`` and ``r^T d2r`` that Gauss-Newton drops (a failed factorisation of an
   indefinite matrix is a rejected step, so mu grows until it is positive definite).
+  ``hessian="auto"``: Gauss-Newton until ``exact_after`` consecutive steps each removed less
+  than half of the KKT error, then the exact Hessian (quadratic convergence where the Gauss-
+  Newton model misses curvature that matters, e.g. at a degenerate optimum); back to
+  Gauss-Newton after an exact step is rejected.
 - All matrices are block tridiagonal (bordered when T is free), factorised by
   :mod:`jaxdetumble.banded` in time linear in the number of nodes.
 
@@ -46,6 +50,9 @@ from jaxdetumble.nlp import NLP, interval_fn, local_model, scaled_residuals, sta
 from jaxdetumble.status import Status
 
 
+HESSIANS = ("gauss-newton", "exact", "auto")
+
+
 @dataclasses.dataclass(frozen=True)
 class SolverOptions:
     """Static solver settings (hashable, so they can key a jit cache)."""
@@ -53,7 +60,10 @@ class SolverOptions:
     max_iterations: int = 500  # Gauss-Newton steps, accepted or rejected
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
-    hessian: str = "gauss-newton"  # "gauss-newton" or "exact"
+    hessian: str = "auto"  # "gauss-newton", "exact" or "auto"
+    # "auto": Gauss-Newton, and the exact Hessian once this many consecutive steps each
+    # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
+    exact_after: int = 5
     rho0: float = 1e4
     rho_growth: float = 10.0
     rho_max: float = 1e12
@@ -75,9 +85,9 @@ class SolverOptions:
     debug: bool = False
 
     def __post_init__(self):
-        if self.hessian not in ("exact", "gauss-newton"):
-            raise ValueError(f"hessian={self.hessian!r} must be 'exact' or 'gauss-newton'")
-        for name in ("max_iterations", "constraint_tol", "stationarity_tol", "rho0", "mu0",
+        if self.hessian not in HESSIANS:
+            raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
+        for name in ("max_iterations", "exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
                      "beta0", "beta_min"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be positive")
@@ -105,6 +115,8 @@ class SolverState(NamedTuple):
     status: jax.Array
     kkt_error: jax.Array  # of the original problem (beta = 0)
     max_defect: jax.Array
+    n_slow: jax.Array  # consecutive steps that removed less than half of the KKT error
+    exact: jax.Array  # hessian="auto": the exact Hessian is in use
 
 
 def _gradient(nlp: NLP, d, lam, rho):
@@ -113,19 +125,25 @@ def _gradient(nlp: NLP, d, lam, rho):
     return gZ, gT + nlp.w1 * nlp.T_scale / nlp.cost_scale
 
 
-def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho):
-    """Gauss-Newton (or exact) Hessian of Phi as block-tridiagonal D, O and the T border."""
-    D, O, e, corner = d.normal(rho)
-    if opts.hessian == "exact":
-        f = interval_fn(nlp)
+def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho, exact):
+    """Gauss-Newton Hessian of Phi as block-tridiagonal D, O and the T border; plus the
+    curvature terms (the exact Hessian) for hessian="exact", or for "auto" where ``exact``."""
+    gn = d.normal(rho)
+    if opts.hessian == "gauss-newton":
+        return gn
+    f = interval_fn(nlp)
 
-        def curvature(yk, rk, wk):
-            return jax.hessian(lambda y: jnp.vdot(rk, f(y)[0]) + jnp.vdot(wk, f(y)[1]))(yk)
+    def curvature(yk, rk, wk):
+        return jax.hessian(lambda y: jnp.vdot(rk, f(y)[0]) + jnp.vdot(wk, f(y)[1]))(yk)
 
+    def with_curvature(_):
         H = jax.vmap(curvature)(stack_intervals(Z, zT), d.r, lam + rho * d.c)
-        D2, O2, e2, corner2 = scatter_mat(H, nlp.transcription.block_size)
-        D, O, e, corner = D + D2, O + O2, e + e2, corner + corner2
-    return D, O, e, corner
+        return tuple(a + b for a, b in zip(gn, scatter_mat(H, nlp.transcription.block_size)))
+
+    if opts.hessian == "exact":
+        return with_curvature(None)
+    # Under vmap lax.cond becomes a select and computes both branches.
+    return lax.cond(exact, with_curvature, lambda _: gn, None)
 
 
 def _merit(nlp: NLP, r, c, Z, zT, lam, rho, beta):
@@ -205,7 +223,8 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
         lam=jnp.zeros((N, n_c), Z0.dtype), rho=f64(opts.rho0), beta=f64(opts.beta0),
         mu=f64(opts.mu0), c_prev=f64(jnp.inf), n_stuck=jnp.asarray(0),
         steps=jnp.asarray(0), outer=jnp.asarray(0), status=jnp.asarray(int(Status.RUNNING)),
-        kkt_error=f64(jnp.inf), max_defect=f64(jnp.inf),
+        kkt_error=f64(jnp.inf), max_defect=f64(jnp.inf), n_slow=jnp.asarray(0),
+        exact=jnp.asarray(opts.hessian == "exact"),
     )
 
 
@@ -236,9 +255,15 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     beta = jnp.where(do_outer, jnp.maximum(opts.beta_min, jnp.minimum(0.2 * s.beta, s.beta**1.5)), s.beta)
     c_prev = jnp.where(do_outer, cmax, s.c_prev)
 
+    # hessian="auto": slow progress of Gauss-Newton (its model misses the constraint curvature
+    # that near a degenerate optimum makes the true reduced Hessian almost singular).
+    slow_step = finite & ~do_outer & (kkt0 > 0.5 * s.kkt_error)
+    n_slow = jnp.where(slow_step, s.n_slow + 1, 0)
+    exact = s.exact | (n_slow >= opts.exact_after)
+
     # Damped primal-dual Newton step on the barrier problem.
     gZ, gT = _gradient(nlp, d, lam, rho)
-    D, O, e, cTT = _hessian(nlp, opts, d, s.Z.z, s.T.z, lam, rho)
+    D, O, e, cTT = _hessian(nlp, opts, d, s.Z.z, s.T.z, lam, rho, exact)
     sigZ_l = jnp.where(uZ > lZ, s.Z.zl / jnp.where(uZ > lZ, s.Z.z - lZ, 1.0), 0.0)
     sigZ_u = jnp.where(uZ > lZ, s.Z.zu / jnp.where(uZ > lZ, uZ - s.Z.z, 1.0), 0.0)
     fixed = (uZ <= lZ).astype(D.dtype)
@@ -283,6 +308,10 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
                    jnp.where(accept, 2.0 * s.mu, jnp.maximum(10.0 * s.mu, 1e-8)))
     mu = jnp.maximum(mu, opts.mu_min)
     stalled = mu > opts.mu_max
+    if opts.hessian == "auto":  # an exact-Hessian step that failed: back to Gauss-Newton
+        back = exact & ~accept
+        exact, n_slow = exact & ~back, jnp.where(back, 0, n_slow)
+        mu = jnp.where(back, s.mu, mu)
 
     # Bound multipliers: Newton step with their own fraction-to-the-boundary length.
     dzlZ, dzuZ = _dual_step(s.Z, dZ, lZ, uZ, beta, sigZ_l, sigZ_u)
@@ -306,14 +335,15 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     take = accept & ~keep
     pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(take, a, b), new, old)
     if opts.debug:
-        jax.debug.print("it {} kkt0 {:.2e} kktb {:.2e} c {:.2e} beta {:.1e} rho {:.1e} mu {:.1e} a {:.2e} j {} acc {}",
-                        s.steps, kkt0, kkt_b, cmax, s.beta, s.rho, s.mu, alpha, j, accept)
+        jax.debug.print("it {} kkt0 {:.2e} kktb {:.2e} c {:.2e} beta {:.1e} rho {:.1e} mu {:.1e} a {:.2e} j {} acc {} exact {}",
+                        s.steps, kkt0, kkt_b, cmax, s.beta, s.rho, s.mu, alpha, j, accept, exact)
     return SolverState(
         Z=pick(Z_new, s.Z), T=pick(T_new, s.T),
         lam=jnp.where(keep, s.lam, lam), rho=jnp.where(keep, s.rho, rho),
         beta=jnp.where(keep, s.beta, beta), mu=mu, c_prev=c_prev, n_stuck=n_stuck,
         steps=s.steps + jnp.where(keep, 0, 1), outer=s.outer + do_outer.astype(s.outer.dtype),
-        status=status, kkt_error=kkt0, max_defect=cmax,
+        status=status, kkt_error=kkt0, max_defect=cmax, n_slow=n_slow,
+        exact=exact if opts.hessian == "auto" else s.exact,
     )
 
 

@@ -59,10 +59,20 @@ def _variants(paper, time_weighted):
         "anisotropic": paper.replace(inertia=jnp.array(inertia), mass=jnp.array(80.0)),
         "anisotropic-time-weighted": time_weighted.replace(inertia=jnp.array(inertia)),
         "fast-tumble": fast,  # |omega0| = 0.18 rad/s: attitude, rate and position bounds bind
+        "degenerate": _degenerate(paper),
     }
 
 
-CASES = ["paper", "time-weighted", "anisotropic", "anisotropic-time-weighted", "fast-tumble"]
+def _degenerate(paper):
+    """Sample 828 of the default Monte-Carlo distribution (seed 0): the lateral position bound
+    binds over part of the plan and the optimum's reduced Hessian is nearly singular, so pure
+    Gauss-Newton converges only linearly (about 0.3 % per step; test below)."""
+    return paper.replace(v0=jnp.array([-0.07130790357779423, 0.09237085812237936, -0.05030525084871719]),
+                         omega0=jnp.array([-0.0361903766935694, -0.08038191221530788, 0.025747359231774337]))
+
+
+CASES = ["paper", "time-weighted", "anisotropic", "anisotropic-time-weighted", "fast-tumble",
+         "degenerate"]
 
 
 @pytest.fixture(scope="module")
@@ -106,7 +116,7 @@ def test_constraints_met_in_si_units(solved, case):
     assert abs(cost - float(sol.cost)) <= 1e-12 * abs(cost)
 
 
-@pytest.mark.parametrize("case", ["paper", "anisotropic", "fast-tumble"])
+@pytest.mark.parametrize("case", ["paper", "anisotropic", "fast-tumble", "degenerate"])
 def test_kkt_conditions(solved, case):
     """KKT of the NLP in SI units with an independent Lagrangian and the returned multipliers:
     stationarity ``grad cost + J_c^T lam - nu = 0``, dual feasibility (``nu >= 0`` pushes up
@@ -141,6 +151,21 @@ def test_kkt_conditions(solved, case):
     active = free & (np.abs(nu * half) / scale > 1e-4)
     if case == "paper":
         assert (active[:, 0] & (nu[:, 0] < 0)).any(), "the paper optimum touches x_upper[0]"
+
+
+def test_auto_hessian_switches_where_gauss_newton_stalls(solved):
+    """hessian="auto" (the default) solved the degenerate case above (matching IPOPT); pure
+    Gauss-Newton stalls on it, and "auto" leaves the well-conditioned paper solve alone."""
+    sc, sol, _ = solved["degenerate"]
+    assert bool(sol.converged) and int(sol.stats.gn_iterations) <= 60
+    gauss_newton = jd.SolverOptions(hessian="gauss-newton", max_iterations=120)
+    gn = jd.solve(sc, nodes=N, options=gauss_newton)
+    assert gn.status_enum == jd.Status.MAX_ITERATIONS
+    assert float(gn.stats.stationarity) > 100 * jd.SolverOptions().stationarity_tol
+    paper, auto = solved["paper"][0], solved["paper"][1]
+    gn_paper = jd.solve(paper, nodes=N, options=gauss_newton)
+    assert int(auto.stats.gn_iterations) == int(gn_paper.stats.gn_iterations)
+    assert float(auto.cost) == float(gn_paper.cost)
 
 
 def test_plan_reproduced_by_independent_integration(paper):
