@@ -61,6 +61,8 @@ def _parse(argv):
                     help="CPU only: split the host into this many XLA devices (jax_num_cpu_devices)")
     ap.add_argument("--nodes", type=int, default=50)
     ap.add_argument("--method", default="trapezoidal")
+    ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
+                    help="SolverOptions.hessian (default: SolverOptions' default)")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=None)
@@ -110,6 +112,12 @@ def measure_ceilings(jax, jnp, device):
     return flops, bw
 
 
+def _options(jaxdetumble, args):
+    if args.hessian is None:
+        return jaxdetumble.SolverOptions()
+    return jaxdetumble.SolverOptions(hessian=args.hessian)
+
+
 def step_cost(jax, jaxdetumble, scenario, x0, method, nodes, options, device, width=8):
     """(FLOPs, bytes accessed) per problem and solver step: cost_analysis of a compiled,
     vmapped ``solver.step`` at ``width`` problems on ``device``."""
@@ -119,7 +127,7 @@ def step_cost(jax, jaxdetumble, scenario, x0, method, nodes, options, device, wi
     width = min(width, len(x0))
     problems = _batch.Problems(scenario, x0[:width])
     scen = jax.device_put(problems.rows(np.arange(width)), device)
-    prep = jax.jit(jax.vmap(lambda s: _batch._prepare(s, method, nodes, options)))
+    prep = jax.jit(jax.vmap(lambda s: _batch._prepare(s, method, nodes, options, "euler")))
     problem, state = prep(scen)
     step = jax.jit(jax.vmap(lambda p, s: _solver.step(p, options, s)))
     ca = step.lower(problem, state).compile().cost_analysis()
@@ -135,11 +143,12 @@ def bench_jax(jax, jaxdetumble, scenario, x0, schedule, B, args, devices, per_st
 
     on_cpu = devices[0].platform == "cpu"
     chunk = args.chunk_size or min(-(-B // len(devices)) * len(devices), 64 if on_cpu else 8192)
-    solver = BatchSolver(args.method, args.nodes, schedule=schedule, chunk_size=chunk,
+    solver = BatchSolver(args.method, args.nodes, _options(jaxdetumble, args),
+                         schedule=schedule, chunk_size=chunk,
                          width=args.width, devices=devices, round_steps=args.round_steps,
                          min_width=args.min_width)
     t0 = time.perf_counter()
-    bs = solve_batch(scenario, x0[:B], args.method, args.nodes, solver=solver)
+    bs = solve_batch(scenario, x0[:B], args.method, args.nodes, solver.options, solver=solver)
     cold = time.perf_counter() - t0
     compile_s = sum(solver.compile_seconds.values())
     executed = solver.steps_executed
@@ -147,7 +156,7 @@ def bench_jax(jax, jaxdetumble, scenario, x0, schedule, B, args, devices, per_st
     for _ in range(args.repeats):
         solver.steps_executed = 0
         t0 = time.perf_counter()
-        bs = solve_batch(scenario, x0[:B], args.method, args.nodes, solver=solver)
+        bs = solve_batch(scenario, x0[:B], args.method, args.nodes, solver.options, solver=solver)
         walls.append(time.perf_counter() - t0)
         executed = solver.steps_executed
     wall = statistics.median(walls) if walls else max(cold - compile_s, 1e-9)
@@ -293,7 +302,7 @@ def main(argv=None):
         else:
             flops_c = bw_c = np.nan
         per_step = (np.nan, np.nan) if args.no_flops else step_cost(
-            jax, jaxdetumble, scenario, x0, args.method, args.nodes, jaxdetumble.SolverOptions(),
+            jax, jaxdetumble, scenario, x0, args.method, args.nodes, _options(jaxdetumble, args),
             devices[0])
         extra.append(f"- one solver step per problem: {_si(per_step[0], 'FLOP')}, "
                      f"{_si(per_step[1], 'B')} accessed (XLA cost_analysis)")
@@ -326,7 +335,7 @@ def main(argv=None):
         if ref is None:
             from jaxdetumble.batch import solve_batch
 
-            bs = solve_batch(scenario, x0[:K], args.method, args.nodes,
+            bs = solve_batch(scenario, x0[:K], args.method, args.nodes, _options(jaxdetumble, args),
                              schedule="map" if on_cpu else "vmap")
         else:
             bs = ref["bs"][:K]
