@@ -131,19 +131,53 @@ def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho, exact):
     gn = d.normal(rho)
     if opts.hessian == "gauss-newton":
         return gn
+    ops = (nlp, Z, zT, d.r, lam + rho * d.c)
+    curv = _curvature(*ops) if opts.hessian == "exact" else _gated_curvature(exact, ops)
+    return tuple(a + b for a, b in zip(gn, curv))
+
+
+def _curvature(nlp: NLP, Z, zT, r, w):
+    """``r^T d2r + w^T d2c`` (w = lam + rho c) as block-tridiagonal D, O and the T border:
+    per-interval second derivatives of the transcription's interval function."""
     f = interval_fn(nlp)
 
-    def curvature(yk, rk, wk):
+    def one(yk, rk, wk):
         return jax.hessian(lambda y: jnp.vdot(rk, f(y)[0]) + jnp.vdot(wk, f(y)[1]))(yk)
 
-    def with_curvature(_):
-        H = jax.vmap(curvature)(stack_intervals(Z, zT), d.r, lam + rho * d.c)
-        return tuple(a + b for a, b in zip(gn, scatter_mat(H, nlp.transcription.block_size)))
+    H = jax.vmap(one)(stack_intervals(Z, zT), r, w)
+    return scatter_mat(H, nlp.transcription.block_size)
 
-    if opts.hessian == "exact":
-        return with_curvature(None)
-    # Under vmap lax.cond becomes a select and computes both branches.
-    return lax.cond(exact, with_curvature, lambda _: gn, None)
+
+@jax.custom_batching.custom_vmap
+def _gated_curvature(exact, ops):
+    """:func:`_curvature` where ``exact``, zeros elsewhere, computed only where needed: one
+    problem computes it only when ``exact`` (``lax.cond``); a batch (under ``vmap``, where a
+    cond would become a select and every lane would compute it every step) computes it for
+    every lane only when some lane needs it."""
+    return lax.cond(exact, lambda o: _curvature(*o), lambda o: _zeros_like_curvature(o), ops)
+
+
+def _zeros_like_curvature(ops):
+    return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda o: _curvature(*o), ops))
+
+
+@_gated_curvature.def_vmap
+def _gated_curvature_vmap(axis_size, in_batched, exact, ops):
+    exact_batched, ops_batched = in_batched
+    if not exact_batched:
+        exact = jnp.broadcast_to(exact, (axis_size,))
+    axes = jax.tree.map(lambda b: 0 if b else None, ops_batched)
+    batched = jax.vmap(lambda o: _curvature(*o), in_axes=(axes,), axis_size=axis_size)
+
+    def some(o):
+        out = batched(o)
+        return jax.tree.map(lambda a: jnp.where(exact.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0), out)
+
+    def none(o):
+        return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(batched, o))
+
+    out = lax.cond(jnp.any(exact), some, none, ops)
+    return out, jax.tree.map(lambda _: True, out)
 
 
 def _merit(nlp: NLP, r, c, Z, zT, lam, rho, beta):
