@@ -61,7 +61,7 @@ class SolverOptions:
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
     hessian: str = "auto"  # "gauss-newton", "exact" or "auto"
-    # "auto": Gauss-Newton, and the exact Hessian once this many consecutive steps each
+    # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
     exact_after: int = 5
     rho0: float = 1e4
@@ -115,7 +115,8 @@ class SolverState(NamedTuple):
     status: jax.Array
     kkt_error: jax.Array  # of the original problem (beta = 0)
     max_defect: jax.Array
-    n_slow: jax.Array  # consecutive steps that removed less than half of the KKT error
+    n_slow: jax.Array  # consecutive full steps that removed less than half of the KKT error
+    full: jax.Array  # the last step was a full (undamped, unshortened) accepted step
     exact: jax.Array  # hessian="auto": the exact Hessian is in use
 
 
@@ -258,6 +259,7 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
         mu=f64(opts.mu0), c_prev=f64(jnp.inf), n_stuck=jnp.asarray(0),
         steps=jnp.asarray(0), outer=jnp.asarray(0), status=jnp.asarray(int(Status.RUNNING)),
         kkt_error=f64(jnp.inf), max_defect=f64(jnp.inf), n_slow=jnp.asarray(0),
+        full=jnp.asarray(False),
         exact=jnp.asarray(opts.hessian == "exact"),
     )
 
@@ -291,7 +293,8 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
 
     # hessian="auto": slow progress of Gauss-Newton (its model misses the constraint curvature
     # that near a degenerate optimum makes the true reduced Hessian almost singular).
-    slow_step = finite & ~do_outer & (kkt0 > 0.5 * s.kkt_error)
+    # Slow despite a full step: the model, not the globalisation, is at fault.
+    slow_step = finite & ~do_outer & s.full & (kkt0 > 0.5 * s.kkt_error)
     n_slow = jnp.where(slow_step, s.n_slow + 1, 0)
     exact = s.exact | (n_slow >= opts.exact_after)
 
@@ -377,6 +380,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         beta=jnp.where(keep, s.beta, beta), mu=mu, c_prev=c_prev, n_stuck=n_stuck,
         steps=s.steps + jnp.where(keep, 0, 1), outer=s.outer + do_outer.astype(s.outer.dtype),
         status=status, kkt_error=kkt0, max_defect=cmax, n_slow=n_slow,
+        full=take & (j == 0) & (alpha == 1.0),
         exact=exact if opts.hessian == "auto" else s.exact,
     )
 
