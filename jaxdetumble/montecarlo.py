@@ -592,6 +592,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="attitude form of the transcription (default euler, the paper's)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="solver iteration limit (default: SolverOptions)")
+    parser.add_argument("--hessian", default=None, choices=("gauss-newton", "auto", "exact"),
+                        help="SolverOptions.hessian (default gauss-newton; auto: the exact "
+                             "Hessian where Gauss-Newton stalls, 100 %% converged on the default "
+                             "distribution)")
     parser.add_argument("--schedule", choices=SCHEDULES, default=None,
                         help="vmap (default on accelerators), map (default on the CPU), refill")
     parser.add_argument("--chunk-size", type=int, default=None,
@@ -645,8 +649,9 @@ def run(args) -> int:
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.num_processes, process_id=args.process_id)
     devices = jax.local_devices(backend=args.device) if args.device else jax.local_devices()
-    options = SolverOptions() if args.max_iterations is None else SolverOptions(
-        max_iterations=args.max_iterations)
+    chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian))
+              if v is not None}
+    options = SolverOptions(**chosen)
     scenario = load_scenario(args.scenario)
     if args.verify and (note := find_verifier()[1]):
         print(f"jaxdetumble montecarlo: verification unavailable: {note}; solving only",

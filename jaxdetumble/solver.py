@@ -60,7 +60,7 @@ class SolverOptions:
     max_iterations: int = 500  # Gauss-Newton steps, accepted or rejected
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
-    hessian: str = "auto"  # "gauss-newton", "exact" or "auto"
+    hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
     exact_after: int = 5
@@ -143,7 +143,11 @@ def _curvature(nlp: NLP, Z, zT, r, w):
     f = interval_fn(nlp)
 
     def one(yk, rk, wk):
-        return jax.hessian(lambda y: jnp.vdot(rk, f(y)[0]) + jnp.vdot(wk, f(y)[1]))(yk)
+        def weighted(y):
+            r_y, c_y = f(y)
+            return jnp.vdot(rk, r_y) + jnp.vdot(wk, c_y)
+
+        return jax.hessian(weighted)(yk)
 
     H = jax.vmap(one)(stack_intervals(Z, zT), r, w)
     return scatter_mat(H, nlp.transcription.block_size)

@@ -71,6 +71,7 @@ def _degenerate(paper):
                          omega0=jnp.array([-0.0361903766935694, -0.08038191221530788, 0.025747359231774337]))
 
 
+AUTO = jd.SolverOptions(hessian="auto")
 CASES = ["paper", "time-weighted", "anisotropic", "anisotropic-time-weighted", "fast-tumble",
          "degenerate"]
 
@@ -80,7 +81,7 @@ def solved(paper, time_weighted, ipopt_fixed, ipopt_free):
     out = {}
     for name, sc in _variants(paper, time_weighted).items():
         ref = (ipopt_free if sc.T is None else ipopt_fixed).solve(sc)
-        out[name] = (sc, jd.solve(sc, nodes=N), ref)
+        out[name] = (sc, jd.solve(sc, nodes=N, options=AUTO if name == "degenerate" else None), ref)
     return out
 
 
@@ -154,18 +155,33 @@ def test_kkt_conditions(solved, case):
 
 
 def test_auto_hessian_switches_where_gauss_newton_stalls(solved):
-    """hessian="auto" (the default) solved the degenerate case above (matching IPOPT); pure
-    Gauss-Newton stalls on it, and "auto" leaves the well-conditioned paper solve alone."""
+    """hessian="auto" solved the degenerate case above (matching IPOPT); pure Gauss-Newton (the
+    default) stalls on it, and "auto" leaves the well-conditioned paper solve alone."""
     sc, sol, _ = solved["degenerate"]
     assert bool(sol.converged) and int(sol.stats.gn_iterations) <= 60
-    gauss_newton = jd.SolverOptions(hessian="gauss-newton", max_iterations=120)
-    gn = jd.solve(sc, nodes=N, options=gauss_newton)
+    gn = jd.solve(sc, nodes=N, options=jd.SolverOptions(max_iterations=120))
     assert gn.status_enum == jd.Status.MAX_ITERATIONS
     assert float(gn.stats.stationarity) > 100 * jd.SolverOptions().stationarity_tol
-    paper, auto = solved["paper"][0], solved["paper"][1]
-    gn_paper = jd.solve(paper, nodes=N, options=gauss_newton)
+    paper, gn_paper = solved["paper"][0], solved["paper"][1]
+    auto = jd.solve(paper, nodes=N, options=AUTO)
     assert int(auto.stats.gn_iterations) == int(gn_paper.stats.gn_iterations)
     assert float(auto.cost) == float(gn_paper.cost)
+
+
+def test_vmapped_lanes_on_different_hessians_equal_their_single_solves(solved):
+    """Under vmap the exact-Hessian gate (a custom_vmap rule) computes the curvature for the
+    whole batch while one lane needs it: the lane on Gauss-Newton must still take exactly its
+    own Gauss-Newton steps, the degenerate lane its own switch."""
+    names = ("paper", "degenerate")
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *[solved[n][0] for n in names])
+    out = jax.jit(jax.vmap(lambda s: jd.solve(s, nodes=N, options=AUTO)))(batch)
+    singles = {"paper": jd.solve(solved["paper"][0], nodes=N, options=AUTO),
+               "degenerate": solved["degenerate"][1]}
+    for i, name in enumerate(names):
+        one = singles[name]
+        assert int(out.stats.gn_iterations[i]) == int(one.stats.gn_iterations), name
+        assert abs(float(out.cost[i]) - float(one.cost)) <= 1e-12 * float(one.cost), name
+        np.testing.assert_allclose(np.asarray(out.states[i]), np.asarray(one.states), atol=1e-10)
 
 
 def test_plan_reproduced_by_independent_integration(paper):
