@@ -109,7 +109,11 @@ def interval_derivatives(nlp: NLP, y):
     the Jacobian of ``c_k`` (N, n_c, 2b+1), both with respect to ``[z_k, z_{k+1}, zT]``."""
     Z, zT, lam = y
     f = interval_fn(nlp)
-    lk = lambda v, l: 0.5 * jnp.sum(f(v)[0] ** 2) + jnp.vdot(l, f(v)[1])  # noqa: E731
+
+    def lk(v, l):
+        r, c = f(v)
+        return 0.5 * jnp.sum(r**2) + jnp.vdot(l, c)
+
     yk = stack_intervals(Z, zT)
     Hk = jax.vmap(jax.hessian(lk))(yk, lam)
     Jc = jax.vmap(jax.jacfwd(lambda v: f(v)[1]))(yk)

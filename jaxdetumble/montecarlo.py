@@ -40,12 +40,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.batch import SCHEDULES, BatchSolution, BatchSolver, Problems, progress_bar
-from jaxdetumble.solve import check_solve_args
 from jaxdetumble.dynamics import world_inertia
 from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
-from jaxdetumble.solver import SolverOptions
+from jaxdetumble.solve import check_solve_args
+from jaxdetumble.solver import HESSIANS, SolverOptions
 from jaxdetumble.status import Status
 
 STUDY_VERSION = 1
@@ -300,8 +301,8 @@ def _table(chunk: dict) -> dict:
 
 def run_study(scenario, n: int, seed: int = 0, *, out, uncertainty: bool = False,
               method: str = "trapezoidal", nodes: int = 50, options: SolverOptions | None = None,
-              attitude: str = "euler", verify: bool = False, chunk_size: int | None = None, schedule: str | None = None,
-              width: int | None = None, round_steps: int = 10, devices=None,
+              attitude: str = "euler", verify: bool = False, chunk_size: int | None = None,
+              schedule: str | None = None, width: int | None = None, round_steps: int = 10, devices=None,
               progress: bool = False, overwrite: bool = False, process_index: int = 0,
               process_count: int = 1, write_report_files: bool = True) -> StudyResult | None:
     """Run (or resume) the study in ``out``; see the module docstring.
@@ -588,11 +589,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", default="montecarlo", help="output directory (default ./montecarlo)")
     parser.add_argument("--method", default="trapezoidal")
     parser.add_argument("--nodes", type=int, default=50, help="intervals N (default 50)")
-    parser.add_argument("--attitude", default="euler", choices=("euler", "quaternion"),
+    parser.add_argument("--attitude", default="euler", choices=sorted(ATTITUDES),
                         help="attitude form of the transcription (default euler, the paper's)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="solver iteration limit (default: SolverOptions)")
-    parser.add_argument("--hessian", default=None, choices=("gauss-newton", "auto", "exact"),
+    parser.add_argument("--hessian", default=None, choices=HESSIANS,
                         help="SolverOptions.hessian (default gauss-newton; auto: the exact "
                              "Hessian where Gauss-Newton stalls, 100 %% converged on the default "
                              "distribution)")
@@ -659,8 +660,7 @@ def run(args) -> int:
     res = run_study(
         scenario, args.n, args.seed, out=args.out, uncertainty=args.uncertainty,
         method=args.method, nodes=args.nodes, options=options, attitude=args.attitude,
-        verify=args.verify,
-        chunk_size=args.chunk_size, schedule=args.schedule, width=args.width,
+        verify=args.verify, chunk_size=args.chunk_size, schedule=args.schedule, width=args.width,
         round_steps=args.round_steps, devices=devices, progress=not args.no_progress,
         overwrite=args.overwrite, process_index=jax.process_index(),
         process_count=jax.process_count())

@@ -133,13 +133,15 @@ def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho, exact):
     if opts.hessian == "gauss-newton":
         return gn
     ops = (nlp, Z, zT, d.r, lam + rho * d.c)
-    curv = _curvature(*ops) if opts.hessian == "exact" else _gated_curvature(exact, ops)
+    curv = _curvature(ops) if opts.hessian == "exact" else _gated_curvature(exact, ops)
     return tuple(a + b for a, b in zip(gn, curv))
 
 
-def _curvature(nlp: NLP, Z, zT, r, w):
-    """``r^T d2r + w^T d2c`` (w = lam + rho c) as block-tridiagonal D, O and the T border:
-    per-interval second derivatives of the transcription's interval function."""
+def _curvature(ops):
+    """``r^T d2r + w^T d2c`` (w = lam + rho c) as block-tridiagonal D, O and the T border, for
+    ``ops = (nlp, Z, zT, r, w)``: per-interval second derivatives of the transcription's
+    interval function."""
+    nlp, Z, zT, r, w = ops
     f = interval_fn(nlp)
 
     def one(yk, rk, wk):
@@ -159,11 +161,12 @@ def _gated_curvature(exact, ops):
     problem computes it only when ``exact`` (``lax.cond``); a batch (under ``vmap``, where a
     cond would become a select and every lane would compute it every step) computes it for
     every lane only when some lane needs it."""
-    return lax.cond(exact, lambda o: _curvature(*o), lambda o: _zeros_like_curvature(o), ops)
+    return lax.cond(exact, _curvature, lambda o: _zeros_of(_curvature, o), ops)
 
 
-def _zeros_like_curvature(ops):
-    return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(lambda o: _curvature(*o), ops))
+def _zeros_of(fn, *args):
+    """Zeros shaped like ``fn(*args)`` (traced only, never run)."""
+    return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(fn, *args))
 
 
 @_gated_curvature.def_vmap
@@ -172,16 +175,13 @@ def _gated_curvature_vmap(axis_size, in_batched, exact, ops):
     if not exact_batched:
         exact = jnp.broadcast_to(exact, (axis_size,))
     axes = jax.tree.map(lambda b: 0 if b else None, ops_batched)
-    batched = jax.vmap(lambda o: _curvature(*o), in_axes=(axes,), axis_size=axis_size)
+    batched = jax.vmap(_curvature, in_axes=(axes,), axis_size=axis_size)
 
     def some(o):
         out = batched(o)
         return jax.tree.map(lambda a: jnp.where(exact.reshape((-1,) + (1,) * (a.ndim - 1)), a, 0.0), out)
 
-    def none(o):
-        return jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), jax.eval_shape(batched, o))
-
-    out = lax.cond(jnp.any(exact), some, none, ops)
+    out = lax.cond(jnp.any(exact), some, lambda o: _zeros_of(batched, o), ops)
     return out, jax.tree.map(lambda _: True, out)
 
 
@@ -300,7 +300,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     # Slow despite a full step: the model, not the globalisation, is at fault.
     slow_step = finite & ~do_outer & s.full & (kkt0 > 0.5 * s.kkt_error)
     n_slow = jnp.where(slow_step, s.n_slow + 1, 0)
-    exact = s.exact | (n_slow >= opts.exact_after)
+    exact = s.exact | ((opts.hessian == "auto") & (n_slow >= opts.exact_after))
 
     # Damped primal-dual Newton step on the barrier problem.
     gZ, gT = _gradient(nlp, d, lam, rho)
@@ -385,7 +385,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         steps=s.steps + jnp.where(keep, 0, 1), outer=s.outer + do_outer.astype(s.outer.dtype),
         status=status, kkt_error=kkt0, max_defect=cmax, n_slow=n_slow,
         full=take & (j == 0) & (alpha == 1.0),
-        exact=exact if opts.hessian == "auto" else s.exact,
+        exact=exact,
     )
 
 

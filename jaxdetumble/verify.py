@@ -333,7 +333,8 @@ def reference(robot: RobotModel, lay: Layout, nq: int, nv: int, motion: ArmMotio
     tq, tv = lay.target_qpos, lay.target_dof
     dtype = t_fine.dtype
     qpos0 = jnp.zeros(nq, dtype).at[arm_q].set(motion.q_fine[0].reshape(-1))
-    qpos0 = qpos0.at[tq:tq + 3].set(p_t[0]).at[tq + 3:tq + 7].set(quaternions.from_rotation_matrix(R_t[0]))
+    qpos0 = qpos0.at[tq:tq + 3].set(p_t[0])
+    qpos0 = qpos0.at[tq + 3:tq + 7].set(quaternions.from_rotation_matrix(R_t[0]))
     if lay.base_qpos >= 0:
         qpos0 = qpos0.at[lay.base_qpos + 3].set(1.0)
     qvel0 = jnp.zeros(nv, dtype).at[arm_v].set(motion.qdot_fine[0].reshape(-1))
