@@ -25,10 +25,15 @@ def _models(scenario, seed, attitude="euler"):
     Z = Z + 0.3 * rng.normal(size=Z.shape)
     zT = zT * 0.9
     W, T = problem.unscale(Z, zT)
-    args = (W, T, N, problem.model, problem.scale, problem.T_scale, problem.defect_scale,
-            problem.cost_scale)
-    generic = Transcription.local_model(problem.transcription, *args)
-    return problem.transcription.local_model(*args), generic
+    tr = problem.transcription
+
+    @jax.jit  # one compile instead of thousands of eagerly dispatched operations
+    def both(*args):
+        return tr.local_model(args[0], args[1], N, *args[2:]), Transcription.local_model(
+            tr, args[0], args[1], N, *args[2:])
+
+    return both(W, T, problem.model, problem.scale, problem.T_scale, problem.defect_scale,
+                problem.cost_scale)
 
 
 @pytest.mark.parametrize("name, attitude", [("paper", "euler"), ("time-weighted", "euler"),
