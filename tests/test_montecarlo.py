@@ -155,3 +155,23 @@ def test_report_names_every_failure(tmp_path):
     assert "3 / 5 = 60.00 %" in text
     assert "| 2 | MAX_ITERATIONS |" in text and "| 4 | STALLED |" in text
     assert Status.STALLED.message in text
+
+
+def test_solver_flags_reach_the_solver(tmp_path, monkeypatch, capsys):
+    """--hessian and --max-iterations become the study's SolverOptions (nothing else changes);
+    an unknown Hessian is refused by the parser, naming the choices."""
+    seen = {}
+
+    def fake_study(scenario, n, seed, **kw):
+        seen.update(kw)
+        return None  # what a non-zero process returns: nothing to report
+
+    monkeypatch.setattr(montecarlo, "run_study", fake_study)
+    assert cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--hessian", "auto",
+                     "--max-iterations", "7"] + ARGS) == 0
+    assert seen["options"] == jd.SolverOptions(hessian="auto", max_iterations=7)
+    assert cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path)] + ARGS) == 0
+    assert seen["options"] == jd.SolverOptions()
+    with pytest.raises(SystemExit):
+        cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--hessian", "newton"] + ARGS)
+    assert "'gauss-newton', 'exact', 'auto'" in capsys.readouterr().err
