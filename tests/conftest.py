@@ -4,6 +4,11 @@ Compiled programs are shared through a persistent compilation cache private to t
 fresh temporary directory, removed at the end, unless ``JAX_COMPILATION_CACHE_DIR`` is set): the
 notebooks' fresh kernels and the command-line subprocesses then reuse what the suite, or an
 earlier notebook, already compiled, instead of compiling the same solver again.
+
+On jaxlib 0.10 the CPU programs are compiled without XLA's MLIR fusion emitters
+(``--xla_cpu_use_fusion_emitters=false``, set in ``XLA_FLAGS`` before any backend starts, so the
+kernels and subprocesses inherit it): the solver compiles in 3.9 s instead of 6.3 s at the same
+speed (benchmarks/RESULTS.md). Other versions are left alone, since an unknown XLA flag aborts.
 """
 
 import os
@@ -11,6 +16,10 @@ import shutil
 import tempfile
 
 import jax
+import jaxlib
+
+if jaxlib.__version__.startswith("0.10.") and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
 
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:

@@ -283,8 +283,9 @@ def test_batched_check_equals_one_by_one(motions, scenario, held_mjx):
             if isinstance(a, str):
                 continue
             a, b = np.asarray(a), np.asarray(getattr(reports, f.name))[i]
-            if a.dtype.kind == "f":
-                np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-12,
+            if a.dtype.kind == "f":  # to rounding: the vmapped program fuses differently,
+                # and the constraint solver amplifies that in its small forces
+                np.testing.assert_allclose(b, a, rtol=1e-9, atol=1e-9 * max(np.max(np.abs(a)), 1e-3),
                                            err_msg=f"mismatch: {f.name}[{i}]")
             else:
                 np.testing.assert_array_equal(b, a, err_msg=f"mismatch: {f.name}[{i}]")
