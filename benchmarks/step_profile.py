@@ -26,7 +26,11 @@ def _chol(A):
     b = A.shape[0]
     cols = []
     for j in range(b):
-        v = A[:, j] - jnp.sum(jnp.stack(cols, axis=1) * jnp.stack(cols, axis=1)[j][None], axis=1) if j else A[:, j]
+        if j:
+            C = jnp.stack(cols, axis=1)  # (b, j, B): the columns so far
+            v = A[:, j] - jnp.sum(C * C[j][None], axis=1)
+        else:
+            v = A[:, j]
         cols.append(jnp.where((jnp.arange(b) >= j)[:, None], v / jnp.sqrt(v[j]), 0.0))
     return jnp.stack(cols, axis=1)
 

@@ -28,9 +28,9 @@ def _models(scenario, seed, attitude="euler"):
     tr = problem.transcription
 
     @jax.jit  # one compile instead of thousands of eagerly dispatched operations
-    def both(*args):
-        return tr.local_model(args[0], args[1], N, *args[2:]), Transcription.local_model(
-            tr, args[0], args[1], N, *args[2:])
+    def both(W, T, *rest):
+        args = (W, T, N) + rest
+        return tr.local_model(*args), Transcription.local_model(tr, *args)
 
     return both(W, T, problem.model, problem.scale, problem.T_scale, problem.defect_scale,
                 problem.cost_scale)
