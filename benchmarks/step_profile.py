@@ -7,12 +7,14 @@ Times (warm, compile excluded) the whole solver step and its parts on the paper 
 block-tridiagonal Cholesky factorisation and solve of :mod:`jaxdetumble.banded`, and, for
 comparison, the same factorisation and solve written as elementwise operations with the batch as
 the innermost (vector-lane) axis (the "small factorisations unrolled over vector lanes" of
-issue 5: :func:`lane_solve`).
+issue 5: :func:`lane_solve`) and, on the CPU, LAPACK's banded Cholesky (``dpbtrf`` and
+``dpbtrs`` from scipy, which jax depends on) through ``jax.pure_callback``: :func:`lapack_solve`.
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
 import time
 
 import jax
@@ -83,6 +85,43 @@ def lane_solve(D, O, r):
     return jnp.concatenate([xs, xn[None]])[:, :, 0]
 
 
+@functools.lru_cache
+def _band_index(n, b):
+    """Where each entry of LAPACK's lower band storage comes from in ``[D.ravel(), O.ravel()]``
+    (index ``-1``: outside the matrix, stored as 0)."""
+    kd = 2 * b - 1
+    idx = np.full((kd + 1, n * b), -1)
+    for k in range(n):
+        for j in range(b):  # column j of block column k holds H[k b + j + d, k b + j]
+            col = k * b + j
+            idx[: b - j, col] = k * b * b + np.arange(j, b) * b + j  # D[k][j:, j]
+            if k < n - 1:  # H[k+1, k] = O[k]^T: rows of O[k]
+                idx[b - j: 2 * b - j, col] = n * b * b + k * b * b + j * b + np.arange(b)
+    return idx
+
+
+def _lapack_one(D, O, r):
+    """dpbtrf + dpbtrs of one block-tridiagonal system (numpy, lower band storage)."""
+    from scipy.linalg import lapack
+
+    n, b, _ = D.shape
+    idx = _band_index(n, b)
+    src = np.concatenate([D.ravel(), O.ravel(), [0.0]])
+    c, info = lapack.dpbtrf(src[idx], lower=1)
+    x, _ = lapack.dpbtrs(c, r.reshape(-1), lower=1)
+    return x.reshape(n, b) if info == 0 else np.full((n, b), np.nan)
+
+
+def lapack_solve(D, O, r):
+    """The solve of :func:`jaxdetumble.banded.solve` by LAPACK, batched: one callback per batch."""
+
+    def host(D, O, r):
+        D, O, r = (np.asarray(a) for a in (D, O, r))
+        return np.stack([_lapack_one(*a) for a in zip(D, O, r)]).astype(r.dtype)
+
+    return jax.pure_callback(host, jax.ShapeDtypeStruct(r.shape, r.dtype), D, O, r)
+
+
 def _time(f, args, repeats):
     f = jax.jit(f)
     t0 = time.perf_counter()
@@ -124,6 +163,8 @@ def main(argv=None):
         "block Cholesky + solve": (jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0]), None),
         "lanes-last Cholesky + solve": (lanes, None),
     }
+    if args.device == "cpu":
+        parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)
     print(f"device {jax.devices()[0]}; paper scenario, trapezoidal, N = 50 (blocks {D.shape})")
     print("| part | B | ms per problem | compile s |\n| --- | --- | --- | --- |")
     for B in args.batch_sizes:
@@ -138,6 +179,9 @@ def main(argv=None):
     ref = jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0])(*bat(D, O, r))
     err = jnp.max(jnp.abs(lanes(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
     print(f"lanes-last against banded.solve: max |dx| / max |x| = {float(err):.1e}")
+    if args.device == "cpu":
+        err = jnp.max(jnp.abs(lapack_solve(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
+        print(f"LAPACK banded against banded.solve: max |dx| / max |x| = {float(err):.1e}")
 
 
 if __name__ == "__main__":
