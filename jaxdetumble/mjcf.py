@@ -29,7 +29,7 @@ The model (SI units, radians; world frame = the inertial frame = the base frame 
 - Actuators: one ``general`` actuator per joint (``a_j1`` .. ``b_j7``, in joint order), a PD
   servo with feed-forward written as MuJoCo's affine bias,
   ``torque = ctrl - kp q - kv qdot``, so a control sequence
-  ``ctrl = tau_ff + kp q_ref + kv qdot_ref`` (:func:`jaxdetumble.verify.command`) gives
+  ``ctrl = tau_ff + kp q_ref + kv qdot_ref`` (:func:`jaxdetumble.servo.command`) gives
   ``tau_ff + kp (q_ref - q) + kv (qdot_ref - qdot)``. The feedback lives in the model: the same
   open-loop ``ctrl`` drives MJX, ``mujoco.mj_step`` and ``mujoco.rollout`` identically, and
   ``implicitfast`` integrates the velocity gain implicitly.

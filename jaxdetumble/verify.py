@@ -82,11 +82,10 @@ import numpy as np
 
 from jaxdetumble import mjcf, quaternions
 from jaxdetumble.mjcf import ModelOptions
+from jaxdetumble.model_layout import Layout, layout, simulation_model, with_grasp
 from jaxdetumble.robot.arm_motion import ArmMotion, plan_arm_motion, plan_arm_motion_arrays
-from jaxdetumble.robot.inverse_dynamics import arm_inverse_dynamics
-from jaxdetumble.robot.kinematics import forward_kinematics, manipulator_jacobian
 from jaxdetumble.robot.model import RobotModel, paper_robot
-from jaxdetumble.robot.target_motion import hermite
+from jaxdetumble.servo import Reference, command, interp_nodes, reference
 from jaxdetumble.status import describe_flags
 
 with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice when warp is absent
@@ -211,138 +210,6 @@ class VerifyReport:
         if not bool(self.full_horizon):
             text += " (shortened run: the final speed is not checked)"
         return text
-
-
-# ---------------------------------------------------------------------------------------------
-# The model and where things are in it.
-
-
-class Layout(NamedTuple):
-    """Static indices into the model (hashable; one per base mode)."""
-
-    base: str
-    arm_qpos: tuple  # (14,) qpos addresses of the arm joints, model order
-    arm_dof: tuple  # (14,) dof addresses
-    target_qpos: int  # first of 7
-    target_dof: int  # first of 6
-    base_qpos: int  # first of 7 (free base), -1 when held
-    base_dof: int  # first of 6 (free base), -1 when held
-    target_body: int
-    tcp_site: tuple  # (2,) a_tcp, b_tcp
-    grasp_site: tuple  # (2,) target_grasp_a, target_grasp_b
-    root_site: tuple  # (2,) a_root, b_root
-    sensor: tuple  # ((name, adr, dim), ...)
-
-    def sensor_slice(self, name) -> slice:
-        for n, adr, dim in self.sensor:
-            if n == name:
-                return slice(adr, adr + dim)
-        raise KeyError(name)
-
-
-def layout(model: mujoco.MjModel, base: str) -> Layout:
-    """The :class:`Layout` of a model written by :func:`jaxdetumble.mjcf.robot_mjcf`."""
-    joints = [model.joint(n) for n in mjcf.joint_names()]
-    site = lambda n: int(model.site(n).id)  # noqa: E731
-    free = base == "free"
-    sensors = tuple((n, int(model.sensor(n).adr[0]), int(model.sensor(n).dim[0]))
-                    for n in mjcf.sensor_names())
-    return Layout(
-        base=base,
-        arm_qpos=tuple(int(model.jnt_qposadr[j.id]) for j in joints),
-        arm_dof=tuple(int(model.jnt_dofadr[j.id]) for j in joints),
-        target_qpos=int(model.jnt_qposadr[model.joint("target_free").id]),
-        target_dof=int(model.jnt_dofadr[model.joint("target_free").id]),
-        base_qpos=int(model.jnt_qposadr[model.joint("base_free").id]) if free else -1,
-        base_dof=int(model.jnt_dofadr[model.joint("base_free").id]) if free else -1,
-        target_body=int(model.body("target").id),
-        tcp_site=(site("a_tcp"), site("b_tcp")),
-        grasp_site=(site("target_grasp_a"), site("target_grasp_b")),
-        root_site=(site("a_root"), site("b_root")),
-        sensor=sensors,
-    )
-
-
-def simulation_model(robot: RobotModel, grasp, target_mass, target_inertia, base: str,
-                     options: ModelOptions = ModelOptions(), timestep: float = 0.002,
-                     keyframe=None) -> tuple[mujoco.MjModel, str]:
-    """``(MjModel, xml)`` of :func:`jaxdetumble.mjcf.robot_mjcf` for these inputs."""
-    xml = mjcf.robot_mjcf(robot, grasp, float(target_mass), np.asarray(target_inertia),
-                          base=base, options=options, timestep=timestep, keyframe=keyframe)
-    return mjcf.compile_mjcf(xml), xml
-
-
-# ---------------------------------------------------------------------------------------------
-# The reference: servo command along the plan.
-
-
-class Reference(NamedTuple):
-    """The servo reference at the fine times (M, ...) and the initial state."""
-
-    q: jax.Array  # (M, 14)
-    qdot: jax.Array  # (M, 14)
-    tau_ff: jax.Array  # (M, 14) feed-forward torque
-    planned_twist: jax.Array  # (M, 6) target twist of the plan
-    qpos0: jax.Array  # (nq,)
-    qvel0: jax.Array  # (nv,)
-    h: jax.Array  # () fine-grid spacing (s)
-
-
-def command(ref: Reference, i, s, kp, kv):
-    """``(ctrl, q_ref)`` (14,) at time ``t_fine[i] + s h`` (``s`` in [0, 1])."""
-    q, qd = hermite(ref.q[i], ref.q[i + 1], ref.qdot[i], ref.qdot[i + 1], ref.h, s)
-    tau = (1.0 - s) * ref.tau_ff[i] + s * ref.tau_ff[i + 1]
-    return tau + kp * q + kv * qd, q
-
-
-def _interp_nodes(t_fine, t, values):
-    """Linear interpolation of node values (n, ...) to the fine times (M, ...)."""
-    flat = values.reshape(values.shape[0], -1)
-    out = jax.vmap(lambda col: jnp.interp(t_fine, t, col), in_axes=1, out_axes=1)(flat)
-    return out.reshape((t_fine.shape[0],) + values.shape[1:])
-
-
-def _with_grasp(mx, lay: Layout, grasp):
-    """The model with the grasp sites of this plan (traced, so one model serves a batch)."""
-    ids = jnp.array(lay.grasp_site)
-    quat = jax.vmap(quaternions.from_rotation_matrix)(grasp.rot)
-    return mx.replace(site_pos=mx.site_pos.at[ids].set(grasp.r),
-                      site_quat=mx.site_quat.at[ids].set(quat))
-
-
-def reference(robot: RobotModel, lay: Layout, nq: int, nv: int, motion: ArmMotion) -> Reference:
-    """Servo reference, feed-forward torques and the consistent initial state of a plan."""
-    t_fine = motion.t_fine
-    M = t_fine.shape[0]
-    h = t_fine[1] - t_fine[0]
-    qdd = jnp.gradient(motion.qdot_fine, axis=0) / h
-    F = _interp_nodes(t_fine, motion.t, jnp.stack([motion.wrench_a, motion.wrench_b], axis=1))
-    tau_ff = jax.vmap(arm_inverse_dynamics, in_axes=(None, 0, 0, 0, 0))(
-        robot, motion.q_fine, motion.qdot_fine, qdd, F)
-    # The plan's target motion through arm a's end effector and the grasp (eq. 5 inverted).
-    kin = jax.vmap(forward_kinematics, in_axes=(None, 0))(robot, motion.q_fine)
-    twist_ee = jnp.einsum("mij,mj->mi", jax.vmap(manipulator_jacobian)(kin)[:, 0],
-                          motion.qdot_fine[:, 0])
-    R_t = kin.ee_rot[:, 0] @ motion.grasp.rot[0].T
-    p_t = kin.ee_pos[:, 0] - R_t @ motion.grasp.r[0]
-    omega = twist_ee[:, 3:]
-    v = twist_ee[:, :3] - jnp.cross(omega, kin.ee_pos[:, 0] - p_t)
-    twist = jnp.concatenate([v, omega], axis=1)
-
-    arm_q, arm_v = jnp.array(lay.arm_qpos), jnp.array(lay.arm_dof)
-    tq, tv = lay.target_qpos, lay.target_dof
-    dtype = t_fine.dtype
-    qpos0 = jnp.zeros(nq, dtype).at[arm_q].set(motion.q_fine[0].reshape(-1))
-    qpos0 = qpos0.at[tq:tq + 3].set(p_t[0])
-    qpos0 = qpos0.at[tq + 3:tq + 7].set(quaternions.from_rotation_matrix(R_t[0]))
-    if lay.base_qpos >= 0:
-        qpos0 = qpos0.at[lay.base_qpos + 3].set(1.0)
-    qvel0 = jnp.zeros(nv, dtype).at[arm_v].set(motion.qdot_fine[0].reshape(-1))
-    # free joint: linear velocity in the world frame, angular velocity in the body frame
-    qvel0 = qvel0.at[tv:tv + 3].set(v[0]).at[tv + 3:tv + 6].set(R_t[0].T @ omega[0])
-    return Reference(q=motion.q_fine.reshape(M, -1), qdot=motion.qdot_fine.reshape(M, -1),
-                     tau_ff=tau_ff.reshape(M, -1), planned_twist=twist, qpos0=qpos0,
-                     qvel0=qvel0, h=h)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -525,7 +392,7 @@ def _finish(recs: Record, peak: Peak, ref: Reference, motion: ArmMotion, dt, n_i
     recs = Record(*(jnp.asarray(a) for a in recs))
     peak = Peak(*(jnp.asarray(a) for a in peak))
     t = motion.t_fine[:n]
-    planned = _interp_nodes(motion.t_fine, motion.t, motion.base_disturbance)[:n]
+    planned = interp_nodes(motion.t_fine, motion.t, motion.base_disturbance)[:n]
     twist = recs.twist
 
     def ratio(x):
@@ -588,7 +455,7 @@ def _check(mx, motion: ArmMotion, ref: Reference, lay: Layout,
     """The pure check of one plan given its reference: MJX rollout and report."""
     n_int = _intervals(motion, options)
     dt = ref.h / options.steps_per_sample
-    mx = _with_grasp(mx, lay, motion.grasp)
+    mx = with_grasp(mx, lay, motion.grasp)
     mx = mx.replace(opt=mx.opt.replace(timestep=dt))
     recs, peak = _rollout_mjx(mx, lay, ref, n_int, options)
     return _finish(recs, peak, ref, motion, dt, n_int, lay, options, "mjx")
