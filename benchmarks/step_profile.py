@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from jax import lax
+from scipy.linalg import lapack
 
 
 def _chol(A):
@@ -102,8 +103,6 @@ def _band_index(n, b):
 
 def _lapack_one(D, O, r):
     """dpbtrf + dpbtrs of one block-tridiagonal system (numpy, lower band storage)."""
-    from scipy.linalg import lapack
-
     n, b, _ = D.shape
     idx = _band_index(n, b)
     src = np.concatenate([D.ravel(), O.ravel(), [0.0]])
