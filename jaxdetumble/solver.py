@@ -57,7 +57,9 @@ HESSIANS = ("gauss-newton", "exact", "auto")
 class SolverOptions:
     """Static solver settings (hashable, so they can key a jit cache)."""
 
-    max_iterations: int = 500  # Gauss-Newton steps, accepted or rejected
+    # Gauss-Newton steps, accepted or rejected. Heavy targets with a free T and bound position
+    # arcs need up to ~700 (IPOPT ~150 iterations there); the default distribution at most ~450.
+    max_iterations: int = 2000
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"

@@ -60,7 +60,25 @@ def _variants(paper, time_weighted):
         "anisotropic-time-weighted": time_weighted.replace(inertia=jnp.array(inertia)),
         "fast-tumble": fast,  # |omega0| = 0.18 rad/s: attitude, rate and position bounds bind
         "degenerate": _degenerate(paper),
+        "heavy-time-weighted": _heavy(time_weighted),
     }
+
+
+def _heavy(time_weighted):
+    """A 473 kg target with a free T (w1 = 4.5): the position bounds bind over the first part
+    of the plan and the cost is flat in T, so the solve takes about 650 steps (IPOPT about 55
+    iterations), beyond the old 500-step default limit."""
+    psi0 = jnp.array([0.313191, -0.515276, 0.21396])
+    return time_weighted.replace(
+        mass=jnp.array(472.538671),
+        inertia=jnp.array([[83.440193, -14.018021, -11.601292], [-14.018021, 64.185129, -31.731944],
+                           [-11.601292, -31.731944, 41.346358]]),
+        psi0=psi0, v0=jnp.array([-0.108305, -0.060324, 0.053346]),
+        omega0=jnp.array([0.043936, -0.022731, -0.049306]), w1=jnp.array(4.531224),
+        u_lower=jnp.array([-19.223064] * 3 + [-8.186848] * 3),
+        u_upper=jnp.array([19.223064] * 3 + [8.186848] * 3),
+        x_lower=time_weighted.x_lower.at[3:6].set(psi0 - 1.0).at[9:].set(-0.25),
+        x_upper=time_weighted.x_upper.at[3:6].set(psi0 + 1.0).at[9:].set(0.25))
 
 
 def _degenerate(paper):
@@ -73,7 +91,7 @@ def _degenerate(paper):
 
 AUTO = jd.SolverOptions(hessian="auto")
 CASES = ["paper", "time-weighted", "anisotropic", "anisotropic-time-weighted", "fast-tumble",
-         "degenerate"]
+         "degenerate", "heavy-time-weighted"]
 
 
 @pytest.fixture(scope="module")
