@@ -57,9 +57,10 @@ HESSIANS = ("gauss-newton", "exact", "auto")
 class SolverOptions:
     """Static solver settings (hashable, so they can key a jit cache)."""
 
-    # Gauss-Newton steps, accepted or rejected. Heavy targets with a free T and bound position
-    # arcs need up to ~700 (IPOPT ~150 iterations there); the default distribution at most ~450.
-    max_iterations: int = 2000
+    # Gauss-Newton steps, accepted or rejected; None: 500 with a fixed T (the default Monte-Carlo
+    # distribution needs at most ~450 with hessian="auto"), 2000 with a free T (heavy targets
+    # with bound position arcs need up to ~700; README "Free T on heavy targets").
+    max_iterations: int | None = None
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
@@ -89,10 +90,18 @@ class SolverOptions:
     def __post_init__(self):
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
-        for name in ("max_iterations", "exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
+        if self.max_iterations is not None and not self.max_iterations > 0:
+            raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
+        for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
                      "beta0", "beta_min"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be positive")
+
+    def iteration_limit(self, free_time: bool) -> int:
+        """``max_iterations``, or its default for a fixed (500) or free (2000) T."""
+        if self.max_iterations is not None:
+            return self.max_iterations
+        return 2000 if free_time else 500
 
 
 class Box(NamedTuple):
@@ -369,7 +378,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     T_new = _reset_duals(Box(zTt, s.T.zl + alpha_d * dzlT, s.T.zu + alpha_d * dzuT), lT, uT, beta)
 
     status = jnp.select(
-        [~finite, converged, infeasible, stalled, s.steps + 1 >= opts.max_iterations],
+        [~finite, converged, infeasible, stalled, s.steps + 1 >= opts.iteration_limit(nlp.free_time)],
         [int(Status.NON_FINITE), int(Status.CONVERGED), int(Status.INFEASIBLE),
          int(Status.STALLED), int(Status.MAX_ITERATIONS)],
         int(Status.RUNNING),
