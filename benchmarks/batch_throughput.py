@@ -63,6 +63,8 @@ def _parse(argv):
     ap.add_argument("--method", default="trapezoidal")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
                     help="SolverOptions.hessian (default: SolverOptions' default)")
+    ap.add_argument("--linear-solver", default=None, choices=("scan", "cyclic"),
+                    help="SolverOptions.linear_solver (default: SolverOptions' default, scan)")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=None)
@@ -113,9 +115,9 @@ def measure_ceilings(jax, jnp, device):
 
 
 def _options(jaxdetumble, args):
-    if args.hessian is None:
-        return jaxdetumble.SolverOptions()
-    return jaxdetumble.SolverOptions(hessian=args.hessian)
+    chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver))
+              if v is not None}
+    return jaxdetumble.SolverOptions(**chosen)
 
 
 def step_cost(jax, jaxdetumble, scenario, x0, method, nodes, options, device, width=8):

@@ -4,7 +4,8 @@
 
 Times (warm, compile excluded) the whole solver step and its parts on the paper scenario
 (trapezoidal, N = 50): the Gauss-Newton model (residuals and Jacobians), the normal matrix, the
-block-tridiagonal Cholesky factorisation and solve of :mod:`jaxdetumble.banded`, and, for
+block-tridiagonal solves of :mod:`jaxdetumble.banded` (the sequential block Cholesky by
+``lax.scan`` and the block cyclic reduction that the solver uses), and, for
 comparison, the same factorisation and solve written as elementwise operations with the batch as
 the innermost (vector-lane) axis (the "small factorisations unrolled over vector lanes" of
 issue 5: :func:`lane_solve`) and, on the CPU, LAPACK's banded Cholesky (``dpbtrf`` and
@@ -149,6 +150,7 @@ def main(argv=None):
     sc = jd.load_scenario("paper")
     p = _nlp.build_nlp(sc, "trapezoidal", 50)
     opts = solver.SolverOptions()
+    cyclic = solver.SolverOptions(linear_solver="cyclic")
     s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
     D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
     D = D + 1e-3 * jnp.eye(D.shape[-1])  # a damping that makes it positive definite
@@ -156,10 +158,12 @@ def main(argv=None):
     lanes = lambda D, O, r: jnp.moveaxis(lane_solve(*(jnp.moveaxis(a, 0, -1) for a in (D, O, r))), -1, 0)
     parts = {
         "solver step": (lambda s: solver.step(p, opts, s), (s,)),
+        "solver step, linear_solver=\"cyclic\"": (lambda s: solver.step(p, cyclic, s), (s,)),
         "Gauss-Newton model": (lambda z, t: _nlp.local_model(p, z, t), (s.Z.z, s.T.z)),
         "model + normal matrix": (lambda z, t: _nlp.local_model(p, z, t).normal(1e4), (s.Z.z, s.T.z)),
-        "block Cholesky": (jax.vmap(banded.cholesky), None),
-        "block Cholesky + solve": (jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0]), None),
+        "block Cholesky (scan)": (jax.vmap(banded.cholesky), None),
+        "block Cholesky + solve (scan)": (jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0]), None),
+        "cyclic reduction solve": (jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]), None),
         "lanes-last Cholesky + solve": (lanes, None),
     }
     if args.device == "cpu":
@@ -170,7 +174,7 @@ def main(argv=None):
         bat = lambda *a: jax.tree.map(lambda x: jnp.broadcast_to(x, (B,) + jnp.shape(x)), a)
         for name, (f, a) in parts.items():
             if a is None:  # linear algebra: takes batched arrays itself
-                a = bat(D, O) if name == "block Cholesky" else bat(D, O, r)
+                a = bat(D, O) if name == "block Cholesky (scan)" else bat(D, O, r)
             else:
                 f, a = jax.vmap(f), bat(*a)
             dt, c = _time(f, a, args.repeats)
@@ -178,6 +182,9 @@ def main(argv=None):
     ref = jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0])(*bat(D, O, r))
     err = jnp.max(jnp.abs(lanes(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
     print(f"lanes-last against banded.solve: max |dx| / max |x| = {float(err):.1e}")
+    cyc = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0])(*bat(D, O, r))
+    err = jnp.max(jnp.abs(cyc - ref)) / jnp.max(jnp.abs(ref))
+    print(f"cyclic reduction against banded.solve: max |dx| / max |x| = {float(err):.1e}")
     if args.device == "cpu":
         err = jnp.max(jnp.abs(lapack_solve(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
         print(f"LAPACK banded against banded.solve: max |dx| / max |x| = {float(err):.1e}")

@@ -6,9 +6,20 @@ The Gauss-Newton normal matrix of a collocation NLP couples only neighbouring no
     H = tridiag(O[k-1]^T, D[k], O[k]),   D: (n, b, b),  O: (n - 1, b, b)  (O[k] = H[k, k+1])
 
 A free final time adds one global variable coupled to every block (a border column ``e``: (n, b)
-and a corner scalar ``c``). Factorisation and solves are ``lax.scan`` recursions, so the cost is
-linear in ``n``: O(n b^3) to factor, O(n b^2) per right-hand side. A failed factorisation (the
-matrix is not positive definite) shows up as non-finite entries, which callers test for.
+and a corner scalar ``c``). Two factorisations, both O(n b^3):
+
+- ``"scan"`` (the default; :func:`cholesky`, :func:`cho_solve`): the sequential block Cholesky,
+  three ``lax.scan`` recursions of ``n`` dependent steps (factor, forward, backward).
+- ``"cyclic"`` (:func:`cyclic_solve`): block cyclic reduction, i.e. the block Cholesky of the
+  odd-even (nested dissection) ordering of the blocks. Each of its ``ceil(log2 n)`` levels
+  eliminates every other block at once (batched Cholesky, triangular solves and products), so a
+  solve is about a hundred array operations instead of ``3 n`` dependent steps, for about twice
+  the arithmetic. On the CPU that loses (``benchmarks/step_profile.py``: XLA runs batched small
+  factorisations one matrix at a time); it is meant for accelerators, where each dependent step
+  is a kernel launch.
+
+A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
+which callers test for.
 """
 
 from __future__ import annotations
@@ -17,6 +28,8 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
+
+METHODS = ("scan", "cyclic")
 
 
 def cholesky(D, O):
@@ -73,13 +86,51 @@ def matvec(D, O, x):
     return y
 
 
-def bordered_solve(D, O, e, c, r, r_g):
+def cyclic_solve(D, O, R):
+    """Block cyclic reduction for H X = R, R: (n, b, m).
+
+    The odd blocks ``j`` are eliminated with ``L_j L_j^T = D_j``, ``A_j = L_j^-1 O_{j-1}^T``,
+    ``B_j = L_j^-1 O_j`` and ``C_j = L_j^-1 R_j``; the even blocks keep a block-tridiagonal
+    system (``D - A^T A - B^T B``, couplings ``-A^T B``, right side ``R - A^T C - B^T C``), solved
+    the same way; then ``X_j = L_j^-T (C_j - A_j X_{j-1} - B_j X_{j+1})``.
+    """
+    n, b, _ = D.shape
+    if n == 1:
+        L = jnp.linalg.cholesky(D[0])
+        return solve_triangular(L, solve_triangular(L, R[0], lower=True), lower=True, trans="T")[None]
+    n_odd, n_even = n // 2, (n + 1) // 2
+    pad = lambda a: jnp.concatenate([a, jnp.zeros((n_odd - a.shape[0],) + a.shape[1:], a.dtype)])
+    L = jnp.linalg.cholesky(D[1::2])
+    left = jnp.swapaxes(O[0::2][:n_odd], -1, -2)  # H[j, j-1] = O[j-1]^T
+    right = pad(O[1::2])  # H[j, j+1] = O[j]; zero past the last block
+    X = solve_triangular(L, jnp.concatenate([left, right, R[1::2]], axis=-1), lower=True)
+    A, B, C = X[..., :b], X[..., b:2 * b], X[..., 2 * b:]
+    At, Bt = jnp.swapaxes(A, -1, -2), jnp.swapaxes(B, -1, -2)
+    last = n_even - 1  # even blocks with an even neighbour on the right
+    De = D[0::2].at[:n_odd].add(-At @ A).at[1:].add(-(Bt @ B)[:last])
+    Re = R[0::2].at[:n_odd].add(-At @ C).at[1:].add(-(Bt @ C)[:last])
+    Xe = cyclic_solve(De, -(At @ B)[:last], Re)
+    rhs = C - A @ Xe[:n_odd] - B @ pad(Xe[1:])
+    Xo = solve_triangular(L, rhs, lower=True, trans="T")
+    return jnp.zeros_like(R).at[0::2].set(Xe).at[1::2].set(Xo)
+
+
+def solve_many(D, O, R, method="scan"):
+    """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``) or block
+    cyclic reduction (``"cyclic"``)."""
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} must be one of {METHODS}")
+    if method == "cyclic":
+        return cyclic_solve(D, O, R)
+    return cho_solve(cholesky(D, O), R)
+
+
+def bordered_solve(D, O, e, c, r, r_g, method="scan"):
     """Solve [[H, e], [e^T, c]] [x; x_g] = [r; r_g] by a Schur complement on the scalar x_g.
 
     ``e``: (n, b) border, ``c``: corner scalar. Returns (x (n, b), x_g scalar, ok flag).
     """
-    factor = cholesky(D, O)
-    both = cho_solve(factor, jnp.stack([r, e], axis=-1))
+    both = solve_many(D, O, jnp.stack([r, e], axis=-1), method)
     y, z = both[..., 0], both[..., 1]
     schur = c - jnp.vdot(e, z)
     x_g = (r_g - jnp.vdot(e, y)) / schur
@@ -88,9 +139,9 @@ def bordered_solve(D, O, e, c, r, r_g):
     return x, x_g, ok
 
 
-def solve(D, O, r):
+def solve(D, O, r, method="scan"):
     """Solve H x = r; returns (x, ok) with ok False where the factorisation failed."""
-    x = cho_solve(cholesky(D, O), r)
+    x = solve_many(D, O, r[..., None], method)[..., 0]
     return x, jnp.all(jnp.isfinite(x))
 
 

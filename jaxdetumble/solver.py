@@ -24,7 +24,8 @@ with ``l == u`` and are simply held fixed).
   Newton model misses curvature that matters, e.g. at a degenerate optimum); back to
   Gauss-Newton after an exact step is rejected.
 - All matrices are block tridiagonal (bordered when T is free), factorised by
-  :mod:`jaxdetumble.banded` in time linear in the number of nodes.
+  :mod:`jaxdetumble.banded` in time linear in the number of nodes (``linear_solver``: the
+  sequential block Cholesky or block cyclic reduction).
 
 Converged means ``max |c| <= constraint_tol`` (SI units), the bounds hold (strictly, by
 construction), and the KKT error of the original problem -- Lagrangian gradient
@@ -64,6 +65,10 @@ class SolverOptions:
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
+    # The block-tridiagonal solve (:mod:`jaxdetumble.banded`): "scan", the sequential block
+    # Cholesky (fastest on the CPU), or "cyclic", block cyclic reduction (log2 N batched levels,
+    # for accelerators; not yet measured on one).
+    linear_solver: str = "scan"
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
     exact_after: int = 5
@@ -90,6 +95,8 @@ class SolverOptions:
     def __post_init__(self):
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
+        if self.linear_solver not in banded.METHODS:
+            raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
@@ -328,9 +335,10 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     if nlp.free_time:
         sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
         bgT = gT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
-        dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT)
+        dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
+                                           opts.linear_solver)
     else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ)
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver)
         dT, bgT = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z)
     dZ = jnp.where(ok, dZ, 0.0)
     dT = jnp.where(ok, dT, 0.0)

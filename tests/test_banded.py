@@ -3,6 +3,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from jaxdetumble import banded
 
@@ -18,41 +19,51 @@ def _random_banded(n, b, seed):
     return H, jnp.asarray(D), jnp.asarray(O), rng
 
 
-def test_solve_matvec_and_dense_agree():
+@pytest.mark.parametrize("method", banded.METHODS)
+def test_solve_matvec_and_dense_agree(method):
     H, D, O, rng = _random_banded(7, 5, 0)
     np.testing.assert_array_equal(np.asarray(banded.to_dense(D, O)), H)
     r = rng.normal(size=(7, 5))
-    x, ok = jax.jit(banded.solve)(D, O, jnp.asarray(r))
+    x, ok = jax.jit(banded.solve, static_argnums=3)(D, O, jnp.asarray(r), method)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(H, r.ravel()), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(np.asarray(banded.matvec(D, O, jnp.asarray(r))).ravel(), H @ r.ravel(), rtol=1e-13)
 
 
-def test_bordered_solves():
+@pytest.mark.parametrize("method", banded.METHODS)
+def test_bordered_solves(method):
     H, D, O, rng = _random_banded(6, 4, 1)
     e, e2 = rng.normal(size=(6, 4)), rng.normal(size=(6, 4))
     c, r, rg = 1e3, rng.normal(size=(6, 4)), 0.7
     full = np.block([[H, e.reshape(-1, 1)], [e.reshape(1, -1), np.array([[c]])]])
-    x, xg, ok = banded.bordered_solve(D, O, jnp.asarray(e), c, jnp.asarray(r), rg)
+    x, xg, ok = banded.bordered_solve(D, O, jnp.asarray(e), c, jnp.asarray(r), rg, method)
     ref = np.linalg.solve(full, np.r_[r.ravel(), rg])
     assert bool(ok)
     np.testing.assert_allclose(np.r_[np.asarray(x).ravel(), float(xg)], ref, rtol=1e-11, atol=1e-12)
 
 
-def test_indefinite_matrix_is_flagged():
+@pytest.mark.parametrize("method", banded.METHODS)
+def test_indefinite_matrix_is_flagged(method):
     H, D, O, rng = _random_banded(5, 3, 2)
-    x, ok = banded.solve(D.at[2].set(-jnp.eye(3)), O, jnp.ones((5, 3)))
-    assert not bool(ok)
+    for k in (1, 2):  # an odd block (eliminated first by cyclic reduction) and an even one
+        x, ok = banded.solve(D.at[k].set(-jnp.eye(3)), O, jnp.ones((5, 3)), method)
+        assert not bool(ok), k
+    with pytest.raises(ValueError, match="method='lu'"):
+        banded.solve(D, O, jnp.ones((5, 3)), "lu")
 
 
 def test_every_block_count():
-    """Even and odd block counts, down to one block; several right-hand sides."""
-    for n in (1, 2, 3, 4, 5, 8, 13, 51):
+    """Even and odd block counts, down to one block (cyclic reduction halves them unevenly);
+    several right-hand sides; the sequential Cholesky and cyclic reduction both against dense."""
+    for n in (1, 2, 3, 4, 5, 6, 7, 8, 13, 50, 51):
         H, D, O, rng = _random_banded(n, 3, 10 + n)
         r = rng.normal(size=(n, 3, 2))
+        ref = np.linalg.solve(H, r.reshape(n * 3, 2))
         x = banded.cho_solve(banded.cholesky(D, O), jnp.asarray(r))
-        np.testing.assert_allclose(np.asarray(x).reshape(n * 3, 2), np.linalg.solve(H, r.reshape(n * 3, 2)),
-                                   rtol=1e-11, atol=1e-12, err_msg=f"n={n}")
+        np.testing.assert_allclose(np.asarray(x).reshape(n * 3, 2), ref, rtol=1e-11, atol=1e-12, err_msg=f"n={n}")
+        x = banded.cyclic_solve(D, O, jnp.asarray(r))
+        np.testing.assert_allclose(np.asarray(x).reshape(n * 3, 2), ref, rtol=1e-11, atol=1e-12,
+                                   err_msg=f"cyclic reduction, n={n}")
 
 
 def test_block_lu_solves_and_transposes_like_dense():

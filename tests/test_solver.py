@@ -202,6 +202,19 @@ def test_vmapped_lanes_on_different_hessians_equal_their_single_solves(solved):
         np.testing.assert_allclose(np.asarray(out.states[i]), np.asarray(one.states), atol=1e-10)
 
 
+@pytest.mark.parametrize("case", ["paper", "time-weighted"])
+def test_cyclic_reduction_solves_like_the_scan(solved, case):
+    """linear_solver="cyclic" (block cyclic reduction; bordered when T is free) reaches the same
+    optimum as the default sequential block Cholesky and as IPOPT."""
+    sc, sol, ref = solved[case]
+    cyc = jd.solve(sc, nodes=N, options=jd.SolverOptions(linear_solver="cyclic"))
+    assert bool(cyc.converged), cyc.message
+    assert abs(float(cyc.cost) - ref.cost) <= 1e-6 * abs(ref.cost), (float(cyc.cost), ref.cost)
+    np.testing.assert_allclose(np.asarray(cyc.states), np.asarray(sol.states), atol=1e-6)
+    with pytest.raises(ValueError, match="linear_solver='lu'"):
+        jd.SolverOptions(linear_solver="lu")
+
+
 def test_plan_reproduced_by_independent_integration(paper):
     """Multiple shooting plans are exact for their dynamics: integrating the returned wrench
     (first-order hold) with an adaptive integrator from x0 lands on the planned states."""
