@@ -1,29 +1,40 @@
 #!/bin/bash
-# Every GPU figure of issues 4 and 5 in one device call (at most about 9.5 minutes), written to
-# $OUT, most important first (each step has its own time limit and writes one .md table; their
-# progress lines go to one logs.txt; 7 files in all: the device returns no more than 8):
-# run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
+# The GPU figures of issues 4 and 5, in two device calls of at most about 8 minutes each,
+# written to $OUT, most important first (each step has its own time limit and writes one .md
+# table; their progress lines go to one logs.txt; at most 7 files: the device returns 8):
+#   bash benchmarks/gpu_run.sh        part 1: refill B = 10,000 (default options, with the FLOP/s
+#                                     and bytes/s ceilings), step_profile (scan against cyclic
+#                                     reduction), MJX at B = 1, 64, 1024, refill --hessian auto
+#   bash benchmarks/gpu_run.sh 2      part 2: the on-device queue schedule (default options, then
+#                                     --hessian auto), refill and queue with cyclic reduction
+#   bash benchmarks/gpu_run.sh quick  the first three steps of part 1 (about 6.5 minutes)
+# Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
-# `bash benchmarks/gpu_run.sh quick`: only the first three steps (about 6.5 minutes), for a
-# device budget that is nearly spent.
 # Lessons of the first GPU run (benchmarks/RESULTS.md, 2026-12-15): lock-step vmap batches of
-# 10,000 take minutes (the slowest problem sets the pace), so the batch steps use the refill
-# schedule and --repeats 0 (one cold run, compile subtracted), and MJX compiles ~25 s per size.
-QUICK=; [ "${1:-}" = quick ] && QUICK=1
+# 10,000 take minutes (the slowest problem sets the pace), so the batch steps use the refill or
+# queue schedule and --repeats 0 (one cold run, compile subtracted); MJX compiles ~25 s per size.
+PART=${1:-1}
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --target .site .whl/*.whl \
   && export PYTHONPATH=$PWD/.site:$PWD PYTHONUNBUFFERED=1 || exit
 OUT=${OUT:-gpu_out}; mkdir -p "$OUT"; LOG="$OUT/logs.txt"
 { nvidia-smi --query-gpu=name,memory.total --format=csv; python3 -c "import jax; print(jax.__version__, jax.devices())"; } > "$OUT/gpu.txt" 2>&1
-bt() {  # bt LIMIT NAME ARGS...: batch_throughput, refill, B = 10000, N = 50, float64
-  local limit=$1 name=$2; shift 2
+bt() {  # bt LIMIT NAME SCHEDULE ARGS...: batch_throughput, B = 10000, N = 50, float64
+  local limit=$1 name=$2 schedule=$3; shift 3
   echo "== $name $(date -u +%T)" >> "$LOG"
   timeout "$limit" python3 -m benchmarks.batch_throughput --device gpu --batch-sizes 10000 \
-    --schedules refill --chunk-size 10000 --repeats 0 --ipopt-samples 0 "$@" \
+    --schedules "$schedule" --chunk-size 10000 --repeats 0 --ipopt-samples 0 "$@" \
     --results "$OUT/$name.md" >> "$LOG" 2>&1
 }
+if [ "$PART" = 2 ]; then
+  bt 150 queue queue --no-ceilings
+  bt 120 queue_auto queue --hessian auto --no-ceilings
+  bt 100 refill_cyclic refill --linear-solver cyclic --no-ceilings
+  bt 100 queue_auto_cyclic queue --hessian auto --linear-solver cyclic --no-ceilings
+  ls -la "$OUT"; exit 0
+fi
 # issue 5: problems solved per second, default options (with the FLOP/s and bytes/s ceilings)
-bt 180 bt
+bt 180 bt refill
 # issue 5: where a step's time goes; the sequential block Cholesky against cyclic reduction
 echo "== step $(date -u +%T)" >> "$LOG"
 timeout 50 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 --repeats 10 \
@@ -32,7 +43,6 @@ timeout 50 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 
 echo "== vt $(date -u +%T)" >> "$LOG"
 timeout 130 python3 benchmarks/verify_throughput.py --device gpu --batch-sizes 1 64 1024 \
   --rollout-batch-sizes 0 --results "$OUT/vt.md" >> "$LOG" 2>&1
-[ -n "$QUICK" ] && { ls -la "$OUT"; exit 0; }
-bt 100 bt_cyclic --linear-solver cyclic --no-ceilings
-bt 80 bt_auto --hessian auto --no-ceilings
+[ "$PART" = quick ] && { ls -la "$OUT"; exit 0; }
+bt 100 bt_auto refill --hessian auto --no-ceilings
 ls -la "$OUT"

@@ -35,6 +35,11 @@ cross-device synchronisation inside the solve). Across hosts, run one process pe
   harvests finished problems and refills their slots from the queue (continuous batching), and
   once the queue is empty it compacts the stragglers into half-width slots (down to
   ``min_width``), so the tail does not keep the full width busy.
+- ``"queue"``: the same continuous batching without leaving the device: ``width`` lanes per
+  device iterate in one ``while_loop`` over the device's part of the chunk; after every step a
+  lane whose problem finished stores its final solver state and takes the next problem of the
+  chunk (:func:`_queue_chunk`). No host round trips and one program, but the lanes idle at the
+  end of each chunk while the last problems finish, so chunks should be large against the width.
 
 Compile time is measured separately (ahead-of-time ``lower().compile()``) and kept in
 :attr:`BatchSolver.compile_seconds`; compiled programs are cached per shape.
@@ -47,6 +52,7 @@ import math
 import sys
 import time
 from collections.abc import Iterator, Sequence
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -63,7 +69,7 @@ from jaxdetumble.solution import Solution
 from jaxdetumble.solve import check_solve_args, solution_from_state
 from jaxdetumble.status import Status
 
-SCHEDULES = ("vmap", "map", "refill")
+SCHEDULES = ("vmap", "map", "refill", "queue")
 _COMPILED = {}  # (solver settings, program, argument shapes) -> compiled program
 _AXIS = "batch"
 _RUNNING = int(Status.RUNNING)
@@ -260,6 +266,53 @@ def _select_rows(mask, new, old):
     return jax.tree.map(sel, new, old)
 
 
+class _Queue(NamedTuple):
+    """The carry of :func:`_queue_chunk` (W lanes over a device's C problems)."""
+
+    problem: object  # (W, ...) the NLP of each lane's problem
+    state: object  # (W, ...) each lane's solver state
+    owner: jax.Array  # (W,) the problem index of each lane, -1 once the queue is empty
+    next: jax.Array  # the next problem to admit
+    final: object  # (C, ...) the final solver state of every problem
+    trips: jax.Array  # lock-steps taken
+
+
+def _queue_chunk(scen, method, nodes, opts, attitude, width):
+    """Solve the C problems of ``scen`` (a device's part of a chunk) on ``width`` lanes: each
+    lane iterates :func:`jaxdetumble.solver.step` on its problem until the status leaves
+    RUNNING (the iterates of :func:`jaxdetumble.solve`), stores the final state and takes the
+    next problem. Returns the Solutions of all C problems and the number of lock-steps."""
+    problems, states = jax.vmap(lambda s: _prepare(s, method, nodes, opts, attitude))(scen)
+    C = jax.tree.leaves(scen)[0].shape[0]
+    W = min(width, C)
+    rows = lambda tree, idx: jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
+    lanes = jnp.arange(W)
+    q0 = _Queue(rows(problems, lanes), rows(states, lanes), lanes, jnp.asarray(W), states,
+                jnp.asarray(0))
+
+    def body(q):
+        new = jax.vmap(lambda p, s: _solver.step(p, opts, s))(q.problem, q.state)
+        state = _select_rows(q.state.status == _RUNNING, new, q.state)
+        done = (q.owner >= 0) & (state.status != _RUNNING)
+        slot = jnp.where(done, q.owner, C)  # out of range: dropped
+        final = jax.tree.map(lambda buf, x: buf.at[slot].set(x, mode="drop"), q.final, state)
+        cand = q.next + jnp.cumsum(done) - 1  # the next problems, in lane order
+        take = done & (cand < C)
+        owner = jnp.where(done, jnp.where(take, cand, -1), q.owner)
+
+        def admit(ps):
+            idx = jnp.clip(cand, 0, C - 1)
+            return (_select_rows(take, rows(problems, idx), ps[0]),
+                    _select_rows(take, rows(states, idx), ps[1]))
+
+        problem, state = lax.cond(jnp.any(take), admit, lambda ps: ps, (q.problem, state))
+        nxt = jnp.minimum(q.next + jnp.sum(done), C)
+        return _Queue(problem, state, owner, nxt, final, q.trips + 1)
+
+    q = lax.while_loop(lambda q: jnp.any(q.owner >= 0), body, q0)
+    return jax.vmap(solution_from_state)(problems, scen, q.final), q.trips[None]
+
+
 # ---------------------------------------------------------------------------------------------
 # The batch solver.
 
@@ -313,15 +366,21 @@ class BatchSolver:
         self.schedule = schedule
         self.n_devices = len(self.devices)
         self.mesh = Mesh(np.array(self.devices), (_AXIS,))
-        default_chunk = 64 if on_cpu else 4096
+        # "queue": lanes idle at the end of each chunk, so its chunks are larger.
+        default_chunk = (512 if schedule == "queue" else 64) if on_cpu else 4096
         chunk = chunk_size or default_chunk
         self.chunk_size = -(-chunk // self.n_devices) * self.n_devices  # a multiple of the devices
+        local = self.chunk_size // self.n_devices
         if schedule == "vmap":  # the whole local chunk in lock-step
-            self.width = self.chunk_size // self.n_devices
+            self.width = local
         elif schedule == "map":
             self.width = width or 1
+        elif schedule == "queue":
+            # CPU: a vmapped step of 8 problems costs ~0.9 ms each against ~1.25 ms for one
+            # (benchmarks/RESULTS.md, 2026-12-15); elsewhere a quarter of the chunk (unmeasured).
+            self.width = min(width or (8 if on_cpu else max(1, local // 4)), local)
         else:
-            self.width = width or max(1, self.chunk_size // self.n_devices)
+            self.width = width or max(1, local)
         self.round_steps = round_steps
         # Narrower than this, a refill round costs an accelerator about as much (latency bound)
         # and every width is one more compile; on the CPU a lane-step costs the same at any width.
@@ -366,12 +425,15 @@ class BatchSolver:
         return out
 
     def compiled_chunk(self, scenarios):
-        """The compiled program of one chunk ("vmap" / "map"), e.g. for memory_analysis."""
+        """The compiled program of one chunk ("vmap" / "map" / "queue"), e.g. for
+        memory_analysis."""
         return self._compile("chunk", self._chunk_fn, scenarios)
 
     def _chunk_fn(self):
         m, n, o, a, w = self.method, self.nodes, self.options, self.attitude, self.width
         one = lambda s: _solve_one(s, m, n, o, a)  # noqa: E731
+        if self.schedule == "queue":
+            return self._per_device(lambda s: _queue_chunk(s, m, n, o, a, w))
         if self.schedule == "vmap":
             return self._per_device(jax.vmap(one))
         return self._per_device(lambda s: lax.map(one, s, batch_size=w if w > 1 else None))
@@ -395,8 +457,13 @@ class BatchSolver:
                 idx[idx >= d] = -1
                 scen = self._put(problems.rows(idx))
                 fn = self.compiled_chunk(scen)
-                sol = BatchSolution.from_solution(fn(scen))
-                self.steps_executed += self._lockstep_steps(sol.stats.gn_iterations)
+                if self.schedule == "queue":
+                    out, trips = fn(scen)
+                    sol = BatchSolution.from_solution(out)
+                    self.steps_executed += int(np.sum(np.asarray(trips))) * self.width
+                else:
+                    sol = BatchSolution.from_solution(fn(scen))
+                    self.steps_executed += self._lockstep_steps(sol.stats.gn_iterations)
                 part = sol[: d - c]
                 if progress is not None:
                     progress.update(d - c)

@@ -148,6 +148,8 @@ def test_nan_element_is_non_finite_and_alone(batched, singles):
     ("map", dict(chunk_size=4)),
     # width 2 per device, rounds of 3 steps: refills, then compaction to width 1 at the tail
     ("refill", dict(chunk_size=4, width=2, round_steps=3)),
+    # 2 lanes over each chunk of 4 (refilled on the device); the second chunk padded with NaN
+    ("queue", dict(chunk_size=4, width=2)),
 ])
 def test_schedules_agree(batch, singles, schedule, kw):
     bs = solve_batch(batch, nodes=N, schedule=schedule, **kw)
