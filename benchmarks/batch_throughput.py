@@ -1,15 +1,16 @@
 """Batched throughput: problems solved to tolerance per second, jaxdetumble against CasADi + IPOPT.
 
-For each schedule (``vmap``, ``map``, ``refill``; see :mod:`jaxdetumble.batch`) and batch size B,
-the first B samples of the default Monte-Carlo distribution (seed ``--seed``) are solved with
-``jaxdetumble.solve_batch`` on ``--device``; reported per row:
+For each schedule (``vmap``, ``map``, ``refill``, ``queue``; see :mod:`jaxdetumble.batch`) and
+batch size B, the first B samples of the default Monte-Carlo distribution (seed ``--seed``) are
+solved with ``jaxdetumble.solve_batch`` on ``--device``; reported per row:
 
 - compile s (ahead-of-time ``lower().compile()`` of every program the run needed, not timed in
   the throughput) and wall s (median of ``--repeats`` warm runs; with 0 repeats the cold run
   minus its compile time), converged / B, **solved/s** = converged problems per wall second;
 - iterations (mean / max Gauss-Newton steps) and the lock-step efficiency: the steps the problems
   needed (``sum(iterations + 1)``) over the problem-steps the device computed (a vmapped loop
-  computes every lane until the slowest of its group is done; refill computes full rounds);
+  computes every lane until the slowest of its group is done; refill computes full rounds, queue
+  every lane of every lock-step);
 - memory: ``compiled.memory_analysis()`` (temp + argument + output, per device) of the main
   program divided by the problems it iterates at once (its lanes);
 - FLOP/s and bytes/s: ``cost_analysis()`` of one compiled, vmapped ``solver.step`` (per problem
