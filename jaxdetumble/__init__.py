@@ -1,7 +1,7 @@
 """jaxdetumble: differentiable trajectory optimisation for detumbling a captured target.
 
 Importing the package enables JAX float64 (``jax_enable_x64``): the collocation defects are
-met to 1e-8 in SI units, which float32 cannot represent.
+met to 1e-10 in SI units (``SolverOptions.constraint_tol``), which float32 cannot represent.
 """
 
 import jax as _jax

@@ -339,7 +339,7 @@ class BatchSolver:
     choice.
 
     ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
-    once all its problems are solved (ranges in order for "vmap" / "map"; in order of
+    once all its problems are solved (ranges in order for "vmap" / "map" / "queue"; in order of
     completion for "refill"). ``compile_seconds`` maps each compiled program to its compile
     time; ``steps_executed`` counts the lock-step iterations run (width x rounds), for FLOP
     estimates.
