@@ -383,7 +383,8 @@ class BatchSolver:
             self.width = width or max(1, local)
         self.round_steps = round_steps
         # Narrower than this, a refill round costs an accelerator about as much (latency bound)
-        # and every width is one more compile; on the CPU a lane-step costs the same at any width.
+        # and every width is one more compile; on the CPU a lane-step's cost varies by at most
+        # ~30 % with the width (benchmarks/RESULTS.md).
         self.min_width = min_width or (1 if on_cpu else max(1, self.width // 32))
         self.compile_seconds: dict[str, float] = {}  # compiles this solver did
         self.steps_executed = 0  # problem-steps computed in lock-step (incl. frozen / padding)
