@@ -5,7 +5,8 @@
 Times (warm, compile excluded) the whole solver step and its parts on the paper scenario
 (trapezoidal, N = 50): the Gauss-Newton model (residuals and Jacobians), the normal matrix, the
 block-tridiagonal solves of :mod:`jaxdetumble.banded` (the sequential block Cholesky by
-``lax.scan`` and the block cyclic reduction that the solver uses), and, for
+``lax.scan``, the solver's default, and block cyclic reduction, its ``linear_solver="cyclic"``),
+and, for
 comparison, the same factorisation and solve written as elementwise operations with the batch as
 the innermost (vector-lane) axis (the "small factorisations unrolled over vector lanes" of
 issue 5: :func:`lane_solve`) and, on the CPU, LAPACK's banded Cholesky (``dpbtrf`` and
@@ -179,10 +180,10 @@ def main(argv=None):
                 f, a = jax.vmap(f), bat(*a)
             dt, c = _time(f, a, args.repeats)
             print(f"| {name} | {B} | {dt / B * 1e3:.3f} | {c:.1f} |")
-    ref = jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0])(*bat(D, O, r))
+    ref = parts["block Cholesky + solve (scan)"][0](*bat(D, O, r))
     err = jnp.max(jnp.abs(lanes(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
     print(f"lanes-last against banded.solve: max |dx| / max |x| = {float(err):.1e}")
-    cyc = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0])(*bat(D, O, r))
+    cyc = parts["cyclic reduction solve"][0](*bat(D, O, r))
     err = jnp.max(jnp.abs(cyc - ref)) / jnp.max(jnp.abs(ref))
     print(f"cyclic reduction against banded.solve: max |dx| / max |x| = {float(err):.1e}")
     if args.device == "cpu":

@@ -96,8 +96,7 @@ def cyclic_solve(D, O, R):
     """
     n, b, _ = D.shape
     if n == 1:
-        L = jnp.linalg.cholesky(D[0])
-        return solve_triangular(L, solve_triangular(L, R[0], lower=True), lower=True, trans="T")[None]
+        return cho_solve(cholesky(D, O), R)
     n_odd, n_even = n // 2, (n + 1) // 2
     pad = lambda a: jnp.concatenate([a, jnp.zeros((n_odd - a.shape[0],) + a.shape[1:], a.dtype)])
     L = jnp.linalg.cholesky(D[1::2])

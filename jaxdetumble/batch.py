@@ -285,9 +285,8 @@ def _queue_chunk(scen, method, nodes, opts, attitude, width):
     problems, states = jax.vmap(lambda s: _prepare(s, method, nodes, opts, attitude))(scen)
     C = jax.tree.leaves(scen)[0].shape[0]
     W = min(width, C)
-    rows = lambda tree, idx: jax.tree.map(lambda a: a[idx], tree)  # noqa: E731
     lanes = jnp.arange(W)
-    q0 = _Queue(rows(problems, lanes), rows(states, lanes), lanes, jnp.asarray(W), states,
+    q0 = _Queue(_gather(problems, lanes), _gather(states, lanes), lanes, jnp.asarray(W), states,
                 jnp.asarray(0))
 
     def body(q):
@@ -302,8 +301,8 @@ def _queue_chunk(scen, method, nodes, opts, attitude, width):
 
         def admit(ps):
             idx = jnp.clip(cand, 0, C - 1)
-            return (_select_rows(take, rows(problems, idx), ps[0]),
-                    _select_rows(take, rows(states, idx), ps[1]))
+            return (_select_rows(take, _gather(problems, idx), ps[0]),
+                    _select_rows(take, _gather(states, idx), ps[1]))
 
         problem, state = lax.cond(jnp.any(take), admit, lambda ps: ps, (q.problem, state))
         nxt = jnp.minimum(q.next + jnp.sum(done), C)
