@@ -5,12 +5,12 @@
 Times (warm, compile excluded) the whole solver step and its parts on the paper scenario
 (trapezoidal, N = 50): the Gauss-Newton model (residuals and Jacobians), the normal matrix, the
 block-tridiagonal solves of :mod:`jaxdetumble.banded` (the sequential block Cholesky by
-``lax.scan``, the solver's default, and block cyclic reduction, its ``linear_solver="cyclic"``),
-and, for
-comparison, the same factorisation and solve written as elementwise operations with the batch as
-the innermost (vector-lane) axis (the "small factorisations unrolled over vector lanes" of
-issue 5: :func:`lane_solve`) and, on the CPU, LAPACK's banded Cholesky (``dpbtrf`` and
-``dpbtrs`` from scipy, which jax depends on) through ``jax.pure_callback``: :func:`lapack_solve`.
+``lax.scan``, the solver's default; block cyclic reduction, ``linear_solver="cyclic"``; the
+block Cholesky written as elementwise operations with the batch as the innermost, vector-lane
+axis, ``linear_solver="lanes"``: the "small factorisations unrolled over vector lanes" of
+issue 5, :func:`jaxdetumble.banded.lane_solve`) and, for comparison on the CPU, LAPACK's banded
+Cholesky (``dpbtrf`` and ``dpbtrs`` from scipy, which jax depends on) through
+``jax.pure_callback``: :func:`lapack_solve`.
 """
 
 from __future__ import annotations
@@ -24,68 +24,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 from scipy.linalg import lapack
-
-
-def _chol(A):
-    """Cholesky of (b, b, B) matrices, column by column (left-looking), lanes last."""
-    b = A.shape[0]
-    cols = []
-    for j in range(b):
-        if j:
-            C = jnp.stack(cols, axis=1)  # (b, j, B): the columns so far
-            v = A[:, j] - jnp.sum(C * C[j][None], axis=1)
-        else:
-            v = A[:, j]
-        cols.append(jnp.where((jnp.arange(b) >= j)[:, None], v / jnp.sqrt(v[j]), 0.0))
-    return jnp.stack(cols, axis=1)
-
-
-def _trsm(L, R, trans=False):
-    """Solve L X = R (or L^T X = R) for (b, b, B) L and (b, m, B) R, row by row."""
-    b = L.shape[0]
-    rows = [None] * b
-    for i in (reversed(range(b)) if trans else range(b)):
-        done = range(i + 1, b) if trans else range(i)
-        if done:
-            Li = L[i + 1:, i] if trans else L[i, :i]
-            rows[i] = (R[i] - jnp.sum(Li[:, None] * jnp.stack([rows[k] for k in done]), axis=0)) / L[i, i]
-        else:
-            rows[i] = R[i] / L[i, i]
-    return jnp.stack(rows)
-
-
-def lane_solve(D, O, r):
-    """The block-tridiagonal solve of :func:`jaxdetumble.banded.solve`, lanes last:
-    D (n, b, b, B), O (n - 1, b, b, B), r (n, b, B)."""
-    L0 = _chol(D[0])
-
-    def factor(Lp, DO):
-        Dk, Ok = DO
-        M = jnp.swapaxes(_trsm(Lp, Ok), 0, 1)
-        Lk = _chol(Dk - jnp.sum(M[:, None] * M[None], axis=2))
-        return Lk, (Lk, M)
-
-    _, (Ld, Ls) = lax.scan(factor, L0, (D[1:], O))
-    Ld = jnp.concatenate([L0[None], Ld])
-    r = r[:, :, None]
-    y0 = _trsm(Ld[0], r[0])
-
-    def fwd(yp, inp):
-        Lk, Mk, rk = inp
-        yk = _trsm(Lk, rk - jnp.sum(Mk[:, :, None] * yp[None], axis=1))
-        return yk, yk
-
-    _, ys = lax.scan(fwd, y0, (Ld[1:], Ls, r[1:]))
-    y = jnp.concatenate([y0[None], ys])
-    xn = _trsm(Ld[-1], y[-1], trans=True)
-
-    def bwd(xk1, inp):
-        Lk, Mk, yk = inp
-        xk = _trsm(Lk, yk - jnp.sum(jnp.swapaxes(Mk, 0, 1)[:, :, None] * xk1[None], axis=1), trans=True)
-        return xk, xk
-
-    _, xs = lax.scan(bwd, xn, (Ld[:-1], Ls, y[:-1]), reverse=True)
-    return jnp.concatenate([xs, xn[None]])[:, :, 0]
 
 
 @functools.lru_cache
@@ -152,20 +90,22 @@ def main(argv=None):
     p = _nlp.build_nlp(sc, "trapezoidal", 50)
     opts = solver.SolverOptions()
     cyclic = solver.SolverOptions(linear_solver="cyclic")
+    lanes_opts = solver.SolverOptions(linear_solver="lanes")
     s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
     D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
     D = D + 1e-3 * jnp.eye(D.shape[-1])  # a damping that makes it positive definite
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2]))
-    lanes = lambda D, O, r: jnp.moveaxis(lane_solve(*(jnp.moveaxis(a, 0, -1) for a in (D, O, r))), -1, 0)
+    lanes = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "lanes")[0])
     parts = {
         "solver step": (lambda s: solver.step(p, opts, s), (s,)),
         "solver step, linear_solver=\"cyclic\"": (lambda s: solver.step(p, cyclic, s), (s,)),
+        "solver step, linear_solver=\"lanes\"": (lambda s: solver.step(p, lanes_opts, s), (s,)),
         "Gauss-Newton model": (lambda z, t: _nlp.local_model(p, z, t), (s.Z.z, s.T.z)),
         "model + normal matrix": (lambda z, t: _nlp.local_model(p, z, t).normal(1e4), (s.Z.z, s.T.z)),
         "block Cholesky (scan)": (jax.vmap(banded.cholesky), None),
         "block Cholesky + solve (scan)": (jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0]), None),
         "cyclic reduction solve": (jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]), None),
-        "lanes-last Cholesky + solve": (lanes, None),
+        "lanes-last Cholesky + solve (banded.lane_solve)": (lanes, None),
     }
     if args.device == "cpu":
         parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)

@@ -6,7 +6,7 @@ The Gauss-Newton normal matrix of a collocation NLP couples only neighbouring no
     H = tridiag(O[k-1]^T, D[k], O[k]),   D: (n, b, b),  O: (n - 1, b, b)  (O[k] = H[k, k+1])
 
 A free final time adds one global variable coupled to every block (a border column ``e``: (n, b)
-and a corner scalar ``c``). Two factorisations, both O(n b^3):
+and a corner scalar ``c``). Three solvers, all O(n b^3):
 
 - ``"scan"`` (the default; :func:`cholesky`, :func:`cho_solve`): the sequential block Cholesky,
   three ``lax.scan`` recursions of ``n`` dependent steps (factor, forward, backward).
@@ -17,6 +17,10 @@ and a corner scalar ``c``). Two factorisations, both O(n b^3):
   the arithmetic. On the CPU that loses (``benchmarks/step_profile.py``: XLA runs batched small
   factorisations one matrix at a time); it is meant for accelerators, where each dependent step
   is a kernel launch.
+- ``"lanes"`` (:func:`lane_solve`, under ``vmap``): the sequential block Cholesky with the batch
+  as the innermost axis, each small factorisation written as elementwise operations over it
+  (one problem alone uses ``"scan"``), so that an accelerator fuses a block's factorisation into
+  a few kernels instead of a batched library call per operation.
 
 A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
 which callers test for.
@@ -29,7 +33,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
-METHODS = ("scan", "cyclic")
+METHODS = ("scan", "cyclic", "lanes")
 
 
 def cholesky(D, O):
@@ -114,13 +118,95 @@ def cyclic_solve(D, O, R):
     return jnp.zeros_like(R).at[0::2].set(Xe).at[1::2].set(Xo)
 
 
+def _lane_chol(A):
+    """Cholesky of (b, b, W) matrices, lanes last: column by column (left-looking), each entry
+    an elementwise operation over the W lanes."""
+    b = A.shape[0]
+    cols = []
+    for j in range(b):
+        v = A[:, j]
+        if j:
+            C = jnp.stack(cols, axis=1)  # (b, j, W): the columns so far
+            v = v - jnp.sum(C * C[j][None], axis=1)
+        cols.append(jnp.where((jnp.arange(b) >= j)[:, None], v / jnp.sqrt(v[j])[None], 0.0))
+    return jnp.stack(cols, axis=1)
+
+
+def _lane_trsm(L, R, trans=False):
+    """Solve L X = R (``trans``: L^T X = R) for (b, b, W) L and (b, m, W) R, row by row."""
+    b = L.shape[0]
+    rows = [None] * b
+    for i in (reversed(range(b)) if trans else range(b)):
+        done = list(range(i + 1, b) if trans else range(i))
+        acc = R[i]
+        if done:
+            Li = L[i + 1:, i] if trans else L[i, :i]  # (len(done), W)
+            acc = acc - jnp.sum(Li[:, None] * jnp.stack([rows[k] for k in done]), axis=0)
+        rows[i] = acc / L[i, i][None]
+    return jnp.stack(rows)
+
+
+def lane_solve(D, O, R):
+    """The sequential block Cholesky solve of H X = R with the batch as the innermost
+    (vector-lane) axis: D (n, b, b, W), O (n - 1, b, b, W), R (n, b, m, W). The small
+    factorisations are elementwise operations over the W lanes, which an accelerator fuses
+    into a few kernels per block instead of one batched library call per operation."""
+    mm = lambda A, B: jnp.sum(A[:, :, None] * B[None], axis=1)  # (i, k, W) @ (k, j, W)
+    tr = lambda A: jnp.swapaxes(A, 0, 1)
+    L0 = _lane_chol(D[0])
+
+    def factor(Lp, DO):
+        Dk, Ok = DO
+        M = tr(_lane_trsm(Lp, Ok))  # L[k+1, k] = O^T Lp^-T
+        Lk = _lane_chol(Dk - mm(M, tr(M)))
+        return Lk, (Lk, M)
+
+    _, (Ld, Ls) = lax.scan(factor, L0, (D[1:], O))
+    Ld = jnp.concatenate([L0[None], Ld])
+    y0 = _lane_trsm(Ld[0], R[0])
+
+    def fwd(yp, inp):
+        Lk, Mk, rk = inp
+        yk = _lane_trsm(Lk, rk - mm(Mk, yp))
+        return yk, yk
+
+    _, ys = lax.scan(fwd, y0, (Ld[1:], Ls, R[1:]))
+    y = jnp.concatenate([y0[None], ys])
+    xn = _lane_trsm(Ld[-1], y[-1], trans=True)
+
+    def bwd(xk1, inp):
+        Lk, Mk, yk = inp
+        xk = _lane_trsm(Lk, yk - mm(tr(Mk), xk1), trans=True)
+        return xk, xk
+
+    _, xs = lax.scan(bwd, xn, (Ld[:-1], Ls, y[:-1]), reverse=True)
+    return jnp.concatenate([xs, xn[None]])
+
+
+@jax.custom_batching.custom_vmap
+def _lanes(D, O, R):
+    """``"lanes"``: one problem is solved by the scan; under ``vmap`` the batch becomes the
+    innermost axis of :func:`lane_solve`."""
+    return cho_solve(cholesky(D, O), R)
+
+
+@_lanes.def_vmap
+def _lanes_vmap(axis_size, in_batched, D, O, R):
+    last = lambda a, b: jnp.moveaxis(a, 0, -1) if b else jnp.broadcast_to(a[..., None], a.shape + (axis_size,))
+    X = lane_solve(*(last(a, b) for a, b in zip((D, O, R), in_batched)))
+    return jnp.moveaxis(X, -1, 0), True
+
+
 def solve_many(D, O, R, method="scan"):
-    """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``) or block
-    cyclic reduction (``"cyclic"``)."""
+    """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
+    cyclic reduction (``"cyclic"``) or, under ``vmap``, the block Cholesky with the batch as
+    the vector-lane axis (``"lanes"``: :func:`lane_solve`)."""
     if method not in METHODS:
         raise ValueError(f"method={method!r} must be one of {METHODS}")
     if method == "cyclic":
         return cyclic_solve(D, O, R)
+    if method == "lanes":
+        return _lanes(D, O, R)
     return cho_solve(cholesky(D, O), R)
 
 

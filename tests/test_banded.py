@@ -66,6 +66,31 @@ def test_every_block_count():
                                    err_msg=f"cyclic reduction, n={n}")
 
 
+def test_lanes_under_vmap():
+    """linear_solver="lanes": under vmap the batch becomes the vector-lane axis of lane_solve;
+    every block count and lane against dense, a lane with an indefinite matrix flagged alone,
+    and a batch that shares the matrix (only the right side batched)."""
+    solve = jax.jit(jax.vmap(lambda D, O, r: banded.solve_many(D, O, r, "lanes")))
+    for n in (1, 2, 3, 8, 51):
+        cases = [_random_banded(n, 3, 40 + n + i) for i in range(3)]
+        D = jnp.stack([c[1] for c in cases])
+        O = jnp.stack([c[2] for c in cases])
+        r = np.random.default_rng(n).normal(size=(3, n, 3, 2))
+        x = np.asarray(solve(D, O, jnp.asarray(r)))
+        for i, (H, *_) in enumerate(cases):
+            np.testing.assert_allclose(x[i].reshape(n * 3, 2), np.linalg.solve(H, r[i].reshape(n * 3, 2)),
+                                       rtol=1e-11, atol=1e-12, err_msg=f"n={n}, lane {i}")
+        if n > 1:
+            bad = D.at[1, n // 2].set(-jnp.eye(3))
+            x = np.asarray(solve(bad, O, jnp.asarray(r)))
+            assert not np.isfinite(x[1]).all() and np.isfinite(x[[0, 2]]).all(), n
+    H, D, O, _ = cases[0]
+    x = jax.vmap(lambda r: banded.solve_many(D, O, r, "lanes"))(jnp.asarray(r))
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(x[i]).reshape(-1, 2), np.linalg.solve(H, r[i].reshape(-1, 2)),
+                                   rtol=1e-11, atol=1e-12)
+
+
 def test_block_lu_solves_and_transposes_like_dense():
     """The unsymmetric bordered block LU (banded_lu) against dense LU, for K and K^T (the
     transpose that reverse mode uses), and the matvec against the dense matrix."""

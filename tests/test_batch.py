@@ -156,6 +156,19 @@ def test_schedules_agree(batch, singles, schedule, kw):
     _assert_same(bs, singles, schedule)
 
 
+def test_lanes_linear_solver_batch(batch, singles):
+    """linear_solver="lanes" (the block Cholesky with the batch as the vector-lane axis) in the
+    queue schedule reaches the optima of the default scan solves one by one, the NaN element
+    alone. Rounding differs from the scan (~1e-10 in a solve), so iteration counts may too."""
+    bs = solve_batch(batch, nodes=N, schedule="queue", chunk_size=4, width=2,
+                     options=jd.SolverOptions(linear_solver="lanes"))
+    for i, s in enumerate(singles):
+        assert int(bs.status[i]) == int(s.status), i
+        if s.converged:
+            np.testing.assert_allclose(bs.cost[i], s.cost, rtol=1e-8, err_msg=f"element {i}")
+            np.testing.assert_allclose(bs.states[i], s.states, rtol=0, atol=1e-6, err_msg=f"element {i}")
+
+
 def test_quaternion_batch_equals_one_at_a_time(scenario, batch):
     """attitude="quaternion" with a (batched) rotation-angle bound: the batch (map schedule, two
     chunks, the second padded) equals quaternion solves one by one, the NaN element alone; the
