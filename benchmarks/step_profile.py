@@ -119,7 +119,7 @@ def main(argv=None):
             else:
                 f, a = jax.vmap(f), bat(*a)
             dt, c = _time(f, a, args.repeats)
-            print(f"| {name} | {B} | {dt / B * 1e3:.3f} | {c:.1f} |")
+            print(f"| {name} | {B} | {dt / B * 1e3:.4g} | {c:.1f} |")
     ref = parts["block Cholesky + solve (scan)"][0](*bat(D, O, r))
     err = jnp.max(jnp.abs(lanes(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
     print(f"lanes-last against banded.solve: max |dx| / max |x| = {float(err):.1e}")
