@@ -69,10 +69,11 @@ def _parse(argv):
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=None)
-    ap.add_argument("--width", type=int, default=None, help="lanes per device (map, refill)")
+    ap.add_argument("--width", type=int, default=None, help="lanes per device (map, refill, queue)")
     ap.add_argument("--round-steps", type=int, default=10)
     ap.add_argument("--min-width", type=int, default=None,
-                    help="refill: narrowest compaction (default 1 on the CPU, width/32 else)")
+                    help="refill and queue: narrowest compaction (default 1 on the CPU; width/32 "
+                         "for refill, width/64 for queue elsewhere)")
     ap.add_argument("--compilation-cache", default=None, metavar="DIR",
                     help="JAX's persistent compilation cache (compile times then drop)")
     ap.add_argument("--repeats", type=int, default=1, help="warm runs timed (0: cold minus compile)")

@@ -2,13 +2,13 @@
 # The GPU figures of issues 4 and 5, in two device calls of at most about 8 minutes each,
 # written to $OUT, most important first (each step has its own time limit and writes one .md
 # table; their progress lines go to one logs.txt; at most 7 files: the device returns 8):
-#   bash benchmarks/gpu_run.sh        part 1: the on-device queue at B = 10,000 (default options,
-#                                     with the FLOP/s and bytes/s ceilings), step_profile at
-#                                     B = 1000 and 4000, the queue with linear_solver "lanes" and
-#                                     "cyclic", the refill schedule
+#   bash benchmarks/gpu_run.sh        part 1: the on-device queue (with its tail phases) at
+#                                     B = 10,000 (with the FLOP/s and bytes/s ceilings) and
+#                                     100,000, step_profile at B = 1, 1000, 4000, the queue with
+#                                     cyclic reduction, the refill schedule
 #   bash benchmarks/gpu_run.sh 2      part 2: MJX at B = 1, 64, 1024, then --hessian auto with
 #                                     queue, refill and queue + cyclic reduction
-#   bash benchmarks/gpu_run.sh quick  the first three steps of part 1 (about 5.5 minutes)
+#   bash benchmarks/gpu_run.sh quick  the first three steps of part 1 (about 6.5 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -37,14 +37,15 @@ if [ "$PART" = 2 ]; then
   bt 100 queue_auto_cyclic queue --hessian auto --linear-solver cyclic --no-ceilings
   ls -la "$OUT"; exit 0
 fi
-# issue 5: problems solved per second at B = 10,000; the on-device queue first (with the FLOP/s
-# and bytes/s ceilings), where a step's time goes, the queue with the other linear solvers, refill
+# issue 5: problems solved per second; the on-device queue first (B = 10,000 with the FLOP/s and
+# bytes/s ceilings, then B = 100,000 in the default chunks of 16384), where a step's time goes,
+# the queue with cyclic reduction, the refill schedule (later arguments override bt's)
 bt 150 queue queue
+bt 150 queue100k queue --batch-sizes 100000 --chunk-size 16384 --no-ceilings
 echo "== step $(date -u +%T)" >> "$LOG"
-timeout 70 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1000 4000 --repeats 10 \
+timeout 90 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 4000 --repeats 10 \
   > "$OUT/step.md" 2>> "$LOG"
-bt 100 queue_lanes queue --linear-solver lanes --no-ceilings
 [ "$PART" = quick ] && { ls -la "$OUT"; exit 0; }
 bt 100 queue_cyclic queue --linear-solver cyclic --no-ceilings
-bt 140 refill refill --no-ceilings
+bt 80 refill refill --no-ceilings
 ls -la "$OUT"

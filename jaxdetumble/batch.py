@@ -38,8 +38,10 @@ cross-device synchronisation inside the solve). Across hosts, run one process pe
 - ``"queue"``: the same continuous batching without leaving the device: ``width`` lanes per
   device iterate in one ``while_loop`` over the device's part of the chunk; after every step a
   lane whose problem finished stores its final solver state and takes the next problem of the
-  chunk (:func:`_queue_chunk`). No host round trips and one program, but the lanes idle at the
-  end of each chunk while the last problems finish, so chunks should be large against the width.
+  chunk (:func:`_queue_chunk`). No host round trips and one program; once the queue is empty the
+  running problems are compacted into ``width / 8``, ``/ 64``, ... lanes (down to
+  ``min_width``), so the tail of a chunk costs narrow steps; chunks should still be large
+  against the width. The default on accelerators.
 
 Compile time is measured separately (ahead-of-time ``lower().compile()``) and kept in
 :attr:`BatchSolver.compile_seconds`; compiled programs are cached per shape.
@@ -274,20 +276,32 @@ class _Queue(NamedTuple):
     owner: jax.Array  # (W,) the problem index of each lane, -1 once the queue is empty
     next: jax.Array  # the next problem to admit
     final: object  # (C, ...) the final solver state of every problem
-    trips: jax.Array  # lock-steps taken
+    lane_steps: jax.Array  # lanes x lock-steps computed (idle lanes included)
 
 
-def _queue_chunk(scen, method, nodes, opts, attitude, width):
-    """Solve the C problems of ``scen`` (a device's part of a chunk) on ``width`` lanes: each
-    lane iterates :func:`jaxdetumble.solver.step` on its problem until the status leaves
+def queue_widths(width, min_width, shrink=8):
+    """The lane counts of the queue's phases: ``width``, then ``width // shrink`` ... down to
+    ``min_width`` (the tail of a chunk runs on fewer lanes once the queue is empty)."""
+    widths = [width]
+    while widths[-1] // shrink >= max(min_width, 1):
+        widths.append(widths[-1] // shrink)
+    return tuple(widths)
+
+
+def _queue_chunk(scen, method, nodes, opts, attitude, widths):
+    """Solve the C problems of ``scen`` (a device's part of a chunk) on ``widths[0]`` lanes:
+    each lane iterates :func:`jaxdetumble.solver.step` on its problem until the status leaves
     RUNNING (the iterates of :func:`jaxdetumble.solve`), stores the final state and takes the
-    next problem. Returns the Solutions of all C problems and the number of lock-steps."""
+    next problem. Once the queue is empty and the running problems fit the next, narrower
+    width, they are compacted into it (the tail then costs a narrow step, not a full-width one).
+    Returns the Solutions of all C problems and the lane-steps computed."""
     problems, states = jax.vmap(lambda s: _prepare(s, method, nodes, opts, attitude))(scen)
     C = jax.tree.leaves(scen)[0].shape[0]
-    W = min(width, C)
+    widths = tuple(w for w in dict.fromkeys(min(w, C) for w in widths))
+    W = widths[0]
     lanes = jnp.arange(W)
-    q0 = _Queue(_gather(problems, lanes), _gather(states, lanes), lanes, jnp.asarray(W), states,
-                jnp.asarray(0))
+    q = _Queue(_gather(problems, lanes), _gather(states, lanes), lanes, jnp.asarray(W), states,
+               jnp.asarray(0))
 
     def body(q):
         new = jax.vmap(lambda p, s: _solver.step(p, opts, s))(q.problem, q.state)
@@ -306,10 +320,22 @@ def _queue_chunk(scen, method, nodes, opts, attitude, width):
 
         problem, state = lax.cond(jnp.any(take), admit, lambda ps: ps, (q.problem, state))
         nxt = jnp.minimum(q.next + jnp.sum(done), C)
-        return _Queue(problem, state, owner, nxt, final, q.trips + 1)
+        return _Queue(problem, state, owner, nxt, final, q.lane_steps + owner.shape[0])
 
-    q = lax.while_loop(lambda q: jnp.any(q.owner >= 0), body, q0)
-    return jax.vmap(solution_from_state)(problems, scen, q.final), q.trips[None]
+    for k, w in enumerate(widths):
+        narrower = widths[k + 1] if k + 1 < len(widths) else 0
+
+        def more(q, narrower=narrower):
+            busy = q.owner >= 0
+            return jnp.any(busy) & ((q.next < C) | (jnp.sum(busy) > narrower))
+
+        q = lax.while_loop(more, body, q)
+        if narrower:  # the running lanes (at most `narrower`) first; idle lanes fill the rest
+            keep = jnp.nonzero(q.owner >= 0, size=narrower, fill_value=0)[0]
+            idle = jnp.arange(narrower) >= jnp.sum(q.owner >= 0)
+            q = q._replace(problem=_gather(q.problem, keep), state=_gather(q.state, keep),
+                           owner=jnp.where(idle, -1, q.owner[keep]))
+    return jax.vmap(solution_from_state)(problems, scen, q.final), q.lane_steps[None]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,8 +366,8 @@ class BatchSolver:
     ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
     once all its problems are solved (ranges in order for "vmap" / "map" / "queue"; in order of
     completion for "refill"). ``compile_seconds`` maps each compiled program to its compile
-    time; ``steps_executed`` counts the lock-step iterations run (width x rounds), for FLOP
-    estimates.
+    time; ``steps_executed`` counts the lane-steps computed (width x lock-steps, the queue's
+    tail phases at their narrower width; idle and padding lanes included), for FLOP estimates.
     """
 
     def __init__(self, method: str = "trapezoidal", nodes: int = 50,
@@ -352,7 +378,9 @@ class BatchSolver:
         get_attitude(attitude)  # ValueError naming an unknown attitude
         self.devices = list(devices) if devices is not None else jax.local_devices()
         on_cpu = self.devices[0].platform == "cpu"
-        schedule = schedule or ("map" if on_cpu else "vmap")
+        # Accelerators: the queue (H200, B = 10,000: 734.8 solved/s against the lock-step vmap's
+        # best 185.5 on an H100; benchmarks/RESULTS.md, 2026-12-15).
+        schedule = schedule or ("map" if on_cpu else "queue")
         if schedule not in SCHEDULES:
             raise ValueError(f"schedule={schedule!r} must be one of {SCHEDULES}")
         if not isinstance(round_steps, int) or round_steps < 1:
@@ -365,8 +393,10 @@ class BatchSolver:
         self.schedule = schedule
         self.n_devices = len(self.devices)
         self.mesh = Mesh(np.array(self.devices), (_AXIS,))
-        # "queue": lanes idle at the end of each chunk, so its chunks are larger.
-        default_chunk = (512 if schedule == "queue" else 64) if on_cpu else 4096
+        # "queue": lanes idle at the end of each chunk, so its chunks are larger (accelerators:
+        # 16384 problems, about 4.6 GB, so that each chunk's tail of up to 500 steps is shared
+        # by many problems).
+        default_chunk = (512 if schedule == "queue" else 64) if on_cpu else (16384 if schedule == "queue" else 4096)
         chunk = chunk_size or default_chunk
         self.chunk_size = -(-chunk // self.n_devices) * self.n_devices  # a multiple of the devices
         local = self.chunk_size // self.n_devices
@@ -376,7 +406,8 @@ class BatchSolver:
             self.width = width or 1
         elif schedule == "queue":
             # CPU: a vmapped step of 8 problems costs ~0.9 ms each against ~1.25 ms for one
-            # (benchmarks/RESULTS.md, 2026-12-15); elsewhere a quarter of the chunk (unmeasured).
+            # (benchmarks/RESULTS.md, 2026-12-15); elsewhere a quarter of the chunk (H200: a
+            # step of 4000 costs 28 ms, of 1000 12 ms).
             self.width = min(width or (8 if on_cpu else max(1, local // 4)), local)
         else:
             self.width = width or max(1, local)
@@ -384,12 +415,14 @@ class BatchSolver:
         # Narrower than this, a refill round costs an accelerator about as much (latency bound)
         # and every width is one more compile; on the CPU a lane-step's cost varies by at most
         # ~30 % with the width (benchmarks/RESULTS.md).
-        self.min_width = min_width or (1 if on_cpu else max(1, self.width // 32))
+        # The queue's tail phases (width / 8, / 64, ...; benchmarks/RESULTS.md, 2026-12-15: on the
+        # H200 the tail of 10,000 problems on 2500 lanes was 82 % of the lane-steps).
+        self.min_width = min_width or (1 if on_cpu else max(1, self.width // (64 if schedule == "queue" else 32)))
         self.compile_seconds: dict[str, float] = {}  # compiles this solver did
         self.steps_executed = 0  # problem-steps computed in lock-step (incl. frozen / padding)
         self._used = {}  # program label -> compiled, for memory_analysis
         self._settings = (method, nodes, self.options, attitude, schedule, self.width, round_steps,
-                          tuple(self.devices))
+                          self.min_width, tuple(self.devices))
         self._sharded = NamedSharding(self.mesh, PartitionSpec(_AXIS))
 
     # -- compilation ------------------------------------------------------------------------
@@ -433,7 +466,8 @@ class BatchSolver:
         m, n, o, a, w = self.method, self.nodes, self.options, self.attitude, self.width
         one = lambda s: _solve_one(s, m, n, o, a)  # noqa: E731
         if self.schedule == "queue":
-            return self._per_device(lambda s: _queue_chunk(s, m, n, o, a, w))
+            widths = queue_widths(w, self.min_width)
+            return self._per_device(lambda s: _queue_chunk(s, m, n, o, a, widths))
         if self.schedule == "vmap":
             return self._per_device(jax.vmap(one))
         return self._per_device(lambda s: lax.map(one, s, batch_size=w if w > 1 else None))
@@ -458,9 +492,9 @@ class BatchSolver:
                 scen = self._put(problems.rows(idx))
                 fn = self.compiled_chunk(scen)
                 if self.schedule == "queue":
-                    out, trips = fn(scen)
+                    out, lane_steps = fn(scen)
                     sol = BatchSolution.from_solution(out)
-                    self.steps_executed += int(np.sum(np.asarray(trips))) * self.width
+                    self.steps_executed += int(np.sum(np.asarray(lane_steps)))
                 else:
                     sol = BatchSolution.from_solution(fn(scen))
                     self.steps_executed += self._lockstep_steps(sol.stats.gn_iterations)
@@ -611,7 +645,7 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
     ``method``, ``nodes``, ``options``, ``attitude`` as for :func:`jaxdetumble.solve` (the
     initial states are z-y-x Euler angles and rates in either attitude form); ``schedule``,
     ``chunk_size``, ``width``, ``devices``, ``round_steps``, ``min_width`` choose how the batch
-    runs (module docstring; default schedule "map" on the CPU, "vmap" elsewhere);
+    runs (module docstring; default schedule "map" on the CPU, "queue" elsewhere);
     ``progress`` shows a progress bar; ``solver`` reuses a :class:`BatchSolver` instead of the
     execution arguments.
     """

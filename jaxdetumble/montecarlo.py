@@ -444,9 +444,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "Hessian where Gauss-Newton stalls, 100 %% converged on the default "
                              "distribution)")
     parser.add_argument("--schedule", choices=SCHEDULES, default=None,
-                        help="vmap (default on accelerators), map (default on the CPU), refill")
+                        help="queue (default on accelerators), map (default on the CPU), vmap, refill")
     parser.add_argument("--chunk-size", type=int, default=None,
-                        help="problems per chunk and per file (default 64 on the CPU, 4096 else)")
+                        help="problems per chunk and per file (default 64 on the CPU, 512 for queue; "
+                             "16384 for queue elsewhere, else 4096)")
     parser.add_argument("--width", type=int, default=None,
                         help="problems iterated in lock-step per device (map, refill)")
     parser.add_argument("--round-steps", type=int, default=10, help="steps per refill round")

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 import jaxdetumble as jd
-from jaxdetumble.batch import BatchSolution, BatchSolver, Problems, solve_batch
+from benchmarks.queue_model import lock_steps
+from jaxdetumble.batch import BatchSolution, BatchSolver, Problems, queue_widths, solve_batch
 from jaxdetumble.rotations import rate_matrix, rate_matrix_inv
 from jaxdetumble.sampling import (OMEGA_MAX, V_MAX, sample_initial_states, sample_motion,
                                   sample_scenarios)
@@ -152,8 +153,33 @@ def test_nan_element_is_non_finite_and_alone(batched, singles):
     ("queue", dict(chunk_size=4, width=2)),
 ])
 def test_schedules_agree(batch, singles, schedule, kw):
-    bs = solve_batch(batch, nodes=N, schedule=schedule, **kw)
+    solver = BatchSolver(nodes=N, schedule=schedule, **kw)
+    bs = solve_batch(batch, nodes=N, solver=solver)
     _assert_same(bs, singles, schedule)
+    if schedule == "queue":  # lanes admit the next problems: benchmarks/queue_model.py agrees
+        iters = np.r_[[int(s.stats.gn_iterations) for s in singles], 0, 0]
+        assert lock_steps(iters, kw["width"], chunk=kw["chunk_size"]).sum() == solver.steps_executed
+
+
+def test_queue_tail_compaction(batch, singles):
+    """The queue's tail phases: 8 lanes over a chunk of 8 (6 problems and 2 NaN pads), compacted
+    to 1 lane once only one problem runs (queue_widths(8, 1) = (8, 1)), equal the one-by-one
+    solves and compute fewer lane-steps than the same queue kept at 8 lanes."""
+    assert queue_widths(2500, 39) == (2500, 312, 39) and queue_widths(8, 8) == (8,)
+    runs = {}
+    for min_width in (1, 8):
+        solver = BatchSolver(nodes=N, schedule="queue", chunk_size=8, width=8, min_width=min_width)
+        bs = solve_batch(batch, nodes=N, solver=solver)
+        _assert_same(bs, singles, f"queue, min_width {min_width}")
+        runs[min_width] = solver.steps_executed
+    iters = np.array([int(s.stats.gn_iterations) for s in singles])
+    # without compaction: 8 lanes for as long as the slowest problem runs
+    assert runs[8] == 8 * (iters.max() + 1), runs
+    assert runs[1] < runs[8] - 3 * (np.sort(iters)[-1] - np.sort(iters)[-2]), runs
+    # benchmarks/queue_model.py replays the same lock-steps (the 2 pads stop at once)
+    padded = np.r_[iters, 0, 0]
+    for min_width in (1, 8):
+        assert lock_steps(padded, 8, min_width).sum() == runs[min_width], (min_width, runs)
 
 
 def test_lanes_linear_solver_batch(batch, singles):
