@@ -449,7 +449,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="problems per chunk and per file (default 64 on the CPU, 512 for queue; "
                              "16384 for queue elsewhere, else 4096)")
     parser.add_argument("--width", type=int, default=None,
-                        help="problems iterated in lock-step per device (map, refill)")
+                        help="problems iterated in lock-step per device (map, refill, queue)")
     parser.add_argument("--round-steps", type=int, default=10, help="steps per refill round")
     parser.add_argument("--device", default=None, help="cpu, gpu, ... (default: JAX's default)")
     parser.add_argument("--host-devices", type=int, default=None, metavar="K",
