@@ -66,9 +66,9 @@ class SolverOptions:
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
     # The block-tridiagonal solve (:mod:`jaxdetumble.banded`): "scan", the sequential block
-    # Cholesky (fastest on the CPU), "cyclic", block cyclic reduction (log2 N batched levels), or
-    # "lanes", the block Cholesky with the batch as the vector-lane axis under vmap (both for
-    # accelerators; not yet measured on one).
+    # Cholesky (fastest on the CPU), "cyclic", block cyclic reduction (log2 N batched levels; on
+    # the H200 a step of 1000 problems 8 against 12 ms), or "lanes", the block Cholesky with the
+    # batch as the vector-lane axis under vmap (slower on the CPU and the H200).
     linear_solver: str = "scan"
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
