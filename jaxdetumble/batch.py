@@ -363,7 +363,9 @@ class BatchSolver:
     """Compiled batched solves for one (method, nodes, options, attitude, schedule, devices)
     choice.
 
-    ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
+    ``batch_size``: the number of problems it will solve, if known; the default chunk is then
+    at most the next power of two (so that a small batch on an accelerator does not run a
+    16384-problem chunk of padding). ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
     once all its problems are solved (ranges in order for "vmap" / "map" / "queue"; in order of
     completion for "refill"). ``compile_seconds`` maps each compiled program to its compile
     time; ``steps_executed`` counts the lane-steps computed (width x lock-steps, the queue's
@@ -374,7 +376,8 @@ class BatchSolver:
                  options: _solver.SolverOptions | None = None, *, attitude: str = "euler",
                  schedule: str | None = None, chunk_size: int | None = None,
                  width: int | None = None, devices: Sequence[jax.Device] | None = None,
-                 round_steps: int = 10, min_width: int | None = None):
+                 round_steps: int = 10, min_width: int | None = None,
+                 batch_size: int | None = None):
         get_attitude(attitude)  # ValueError naming an unknown attitude
         self.devices = list(devices) if devices is not None else jax.local_devices()
         on_cpu = self.devices[0].platform == "cpu"
@@ -385,7 +388,8 @@ class BatchSolver:
             raise ValueError(f"schedule={schedule!r} must be one of {SCHEDULES}")
         if not isinstance(round_steps, int) or round_steps < 1:
             raise ValueError(f"round_steps={round_steps!r} must be a positive integer")
-        for name, v in (("chunk_size", chunk_size), ("width", width), ("min_width", min_width)):
+        for name, v in (("chunk_size", chunk_size), ("width", width), ("min_width", min_width),
+                        ("batch_size", batch_size)):
             if v is not None and (not isinstance(v, int) or v < 1):
                 raise ValueError(f"{name}={v!r} must be a positive integer")
         self.method, self.nodes, self.attitude = method, nodes, attitude
@@ -397,7 +401,8 @@ class BatchSolver:
         # 16384 problems, about 4.6 GB, so that each chunk's tail of up to 500 steps is shared
         # by many problems).
         default_chunk = (512 if schedule == "queue" else 64) if on_cpu else (16384 if schedule == "queue" else 4096)
-        chunk = chunk_size or default_chunk
+        # A default chunk no larger than the batch needs (a power of two: few compiled shapes).
+        chunk = chunk_size or min(default_chunk, _next_pow2(batch_size or default_chunk))
         self.chunk_size = -(-chunk // self.n_devices) * self.n_devices  # a multiple of the devices
         local = self.chunk_size // self.n_devices
         if schedule == "vmap":  # the whole local chunk in lock-step
@@ -656,7 +661,8 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
     if solver is None:
         solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                              chunk_size=chunk_size, width=width, devices=devices,
-                             round_steps=round_steps, min_width=min_width)
+                             round_steps=round_steps, min_width=min_width,
+                             batch_size=problems.size)
     elif ((solver.method, solver.nodes, solver.options, solver.attitude)
           != (method, nodes, options or _solver.SolverOptions(), attitude)):
         raise ValueError("solver= was built for another method, nodes, options or attitude")

@@ -317,7 +317,7 @@ def run_study(scenario, n: int, seed: int = 0, *, out, uncertainty: bool = False
     out = Path(out)
     solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                          chunk_size=chunk_size, width=width, devices=devices,
-                         round_steps=round_steps)
+                         round_steps=round_steps, batch_size=n)
     chunk = solver.chunk_size
     verifier, verify_note = find_verifier() if verify else (None, None)
     config = _config(scenario, seed, uncertainty, method, nodes, options, chunk, verify, attitude)

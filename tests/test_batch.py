@@ -253,10 +253,24 @@ def test_bad_inputs_raise(scenario, batch):
         solve_batch(batch, np.zeros((2, 12)), nodes=N)
     with pytest.raises(ValueError, match="schedule"):
         BatchSolver(nodes=N, schedule="fast")
+    with pytest.raises(ValueError, match="batch_size=0"):
+        BatchSolver(nodes=N, batch_size=0)
     with pytest.raises(ValueError, match="nodes"):
         solve_batch(scenario, np.zeros((2, 12)), nodes=1)
     with pytest.raises(ValueError, match="leading batch size"):
         Problems(_mixed(batch))
+
+
+def test_default_chunk_fits_the_batch():
+    """The default chunk is at most the batch's next power of two (a multiple of the devices);
+    an explicit chunk_size is kept; a batch larger than the default keeps the default."""
+    cpu = jax.devices("cpu")[:1]
+    assert BatchSolver(nodes=N, devices=cpu, batch_size=6).chunk_size == 8
+    assert BatchSolver(nodes=N, devices=cpu, schedule="queue", batch_size=100).chunk_size == 128
+    assert BatchSolver(nodes=N, devices=cpu, schedule="queue", batch_size=100).width == 8
+    assert BatchSolver(nodes=N, devices=cpu, batch_size=6, chunk_size=4).chunk_size == 4
+    assert BatchSolver(nodes=N, devices=cpu, batch_size=10**6).chunk_size == 64
+    assert BatchSolver(nodes=N, devices=cpu).chunk_size == 64
 
 
 def _mixed(batch):
