@@ -28,6 +28,9 @@ which callers test for.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 from jax import lax
@@ -36,50 +39,105 @@ from jax.scipy.linalg import solve_triangular
 METHODS = ("scan", "cyclic", "lanes")
 
 
-def cholesky(D, O):
+def _lane_chol(A):
+    """Cholesky of (b, b, W) matrices, lanes last: column by column (left-looking), each entry
+    an elementwise operation over the W lanes."""
+    b = A.shape[0]
+    cols = []
+    for j in range(b):
+        v = A[:, j]
+        if j:
+            C = jnp.stack(cols, axis=1)  # (b, j, W): the columns so far
+            v = v - jnp.sum(C * C[j][None], axis=1)
+        cols.append(jnp.where((jnp.arange(b) >= j)[:, None], v / jnp.sqrt(v[j])[None], 0.0))
+    return jnp.stack(cols, axis=1)
+
+
+def _lane_trsm(L, R, trans=False):
+    """Solve L X = R (``trans``: L^T X = R) for (b, b, W) L and (b, m, W) R, row by row."""
+    b = L.shape[0]
+    rows = [None] * b
+    for i in (reversed(range(b)) if trans else range(b)):
+        done = list(range(i + 1, b) if trans else range(i))
+        acc = R[i]
+        if done:
+            Li = L[i + 1:, i] if trans else L[i, :i]  # (len(done), W)
+            acc = acc - jnp.sum(Li[:, None] * jnp.stack([rows[k] for k in done]), axis=0)
+        rows[i] = acc / L[i, i][None]
+    return jnp.stack(rows)
+
+
+class BlockOps(NamedTuple):
+    """The block operations of the block Cholesky (:func:`cholesky`, :func:`cho_solve`)."""
+
+    chol: Callable  # Cholesky factor of one diagonal block
+    trsm: Callable  # trsm(L, R, trans): L X = R, or L^T X = R
+    mm: Callable  # block product
+
+
+DENSE = BlockOps(jnp.linalg.cholesky,
+                 lambda L, R, trans=False: solve_triangular(L, R, lower=True, trans="T" if trans else 0),
+                 jnp.matmul)
+# Lanes last, (b, b, W) blocks: each entry an elementwise operation over the W lanes.
+LANES = BlockOps(_lane_chol, _lane_trsm, lambda A, B: jnp.sum(A[:, :, None] * B[None], axis=1))
+_tr = lambda A: jnp.swapaxes(A, 0, 1)  # noqa: E731  (the block transpose in either layout)
+
+
+def cholesky(D, O, ops: BlockOps = DENSE):
     """Block Cholesky H = L L^T with L block lower bidiagonal.
 
     Returns ``(Ld, Ls)``: diagonal factors (n, b, b) and sub-diagonal blocks (n - 1, b, b),
-    ``Ls[k] = L[k+1, k] = O[k]^T Ld[k]^-T``.
+    ``Ls[k] = L[k+1, k] = O[k]^T Ld[k]^-T`` (with ``ops=LANES`` every block has a trailing
+    lane axis).
     """
-    L0 = jnp.linalg.cholesky(D[0])
+    L0 = ops.chol(D[0])
 
     def step(L_prev, DO):
         Dk, Ok = DO
         # M = O^T L_prev^-T  <=>  L_prev M^T = O
-        M = solve_triangular(L_prev, Ok, lower=True).T
-        Lk = jnp.linalg.cholesky(Dk - M @ M.T)
+        M = _tr(ops.trsm(L_prev, Ok))
+        Lk = ops.chol(Dk - ops.mm(M, _tr(M)))
         return Lk, (Lk, M)
 
     _, (Ld, Ls) = lax.scan(step, L0, (D[1:], O))
     return jnp.concatenate([L0[None], Ld]), Ls
 
 
-def cho_solve(factor, r):
-    """Solve H x = r for r of shape (n, b) or (n, b, m) with the factor of :func:`cholesky`."""
+def cho_solve(factor, r, ops: BlockOps = DENSE):
+    """Solve H x = r for r of shape (n, b) or (n, b, m) (``ops=LANES``: (n, b, m, W)) with the
+    factor of :func:`cholesky`."""
     Ld, Ls = factor
     vec = r.ndim == 2
     if vec:
         r = r[..., None]
-    y0 = solve_triangular(Ld[0], r[0], lower=True)
+    y0 = ops.trsm(Ld[0], r[0])
 
     def fwd(y_prev, inp):
         Lk, Mk, rk = inp
-        yk = solve_triangular(Lk, rk - Mk @ y_prev, lower=True)
+        yk = ops.trsm(Lk, rk - ops.mm(Mk, y_prev))
         return yk, yk
 
     _, ys = lax.scan(fwd, y0, (Ld[1:], Ls, r[1:]))
     y = jnp.concatenate([y0[None], ys])
-    xn = solve_triangular(Ld[-1], y[-1], lower=True, trans="T")
+    xn = ops.trsm(Ld[-1], y[-1], trans=True)
 
     def bwd(x_next, inp):
         Lk, Mk, yk = inp
-        xk = solve_triangular(Lk, yk - Mk.T @ x_next, lower=True, trans="T")
+        xk = ops.trsm(Lk, yk - ops.mm(_tr(Mk), x_next), trans=True)
         return xk, xk
 
     _, xs = lax.scan(bwd, xn, (Ld[:-1], Ls, y[:-1]), reverse=True)
     x = jnp.concatenate([xs, xn[None]])
     return x[..., 0] if vec else x
+
+
+def lane_solve(D, O, R):
+    """The sequential block Cholesky solve of H X = R with the batch as the innermost
+    (vector-lane) axis: D (n, b, b, W), O (n - 1, b, b, W), R (n, b, m, W). The small
+    factorisations are elementwise operations over the W lanes (:data:`LANES`), which an
+    accelerator could fuse into a few kernels per block instead of one batched library call
+    per operation."""
+    return cho_solve(cholesky(D, O, LANES), R, LANES)
 
 
 def matvec(D, O, x):
@@ -116,71 +174,6 @@ def cyclic_solve(D, O, R):
     rhs = C - A @ Xe[:n_odd] - B @ pad(Xe[1:])
     Xo = solve_triangular(L, rhs, lower=True, trans="T")
     return jnp.zeros_like(R).at[0::2].set(Xe).at[1::2].set(Xo)
-
-
-def _lane_chol(A):
-    """Cholesky of (b, b, W) matrices, lanes last: column by column (left-looking), each entry
-    an elementwise operation over the W lanes."""
-    b = A.shape[0]
-    cols = []
-    for j in range(b):
-        v = A[:, j]
-        if j:
-            C = jnp.stack(cols, axis=1)  # (b, j, W): the columns so far
-            v = v - jnp.sum(C * C[j][None], axis=1)
-        cols.append(jnp.where((jnp.arange(b) >= j)[:, None], v / jnp.sqrt(v[j])[None], 0.0))
-    return jnp.stack(cols, axis=1)
-
-
-def _lane_trsm(L, R, trans=False):
-    """Solve L X = R (``trans``: L^T X = R) for (b, b, W) L and (b, m, W) R, row by row."""
-    b = L.shape[0]
-    rows = [None] * b
-    for i in (reversed(range(b)) if trans else range(b)):
-        done = list(range(i + 1, b) if trans else range(i))
-        acc = R[i]
-        if done:
-            Li = L[i + 1:, i] if trans else L[i, :i]  # (len(done), W)
-            acc = acc - jnp.sum(Li[:, None] * jnp.stack([rows[k] for k in done]), axis=0)
-        rows[i] = acc / L[i, i][None]
-    return jnp.stack(rows)
-
-
-def lane_solve(D, O, R):
-    """The sequential block Cholesky solve of H X = R with the batch as the innermost
-    (vector-lane) axis: D (n, b, b, W), O (n - 1, b, b, W), R (n, b, m, W). The small
-    factorisations are elementwise operations over the W lanes, which an accelerator fuses
-    into a few kernels per block instead of one batched library call per operation."""
-    mm = lambda A, B: jnp.sum(A[:, :, None] * B[None], axis=1)  # (i, k, W) @ (k, j, W)
-    tr = lambda A: jnp.swapaxes(A, 0, 1)
-    L0 = _lane_chol(D[0])
-
-    def factor(Lp, DO):
-        Dk, Ok = DO
-        M = tr(_lane_trsm(Lp, Ok))  # L[k+1, k] = O^T Lp^-T
-        Lk = _lane_chol(Dk - mm(M, tr(M)))
-        return Lk, (Lk, M)
-
-    _, (Ld, Ls) = lax.scan(factor, L0, (D[1:], O))
-    Ld = jnp.concatenate([L0[None], Ld])
-    y0 = _lane_trsm(Ld[0], R[0])
-
-    def fwd(yp, inp):
-        Lk, Mk, rk = inp
-        yk = _lane_trsm(Lk, rk - mm(Mk, yp))
-        return yk, yk
-
-    _, ys = lax.scan(fwd, y0, (Ld[1:], Ls, R[1:]))
-    y = jnp.concatenate([y0[None], ys])
-    xn = _lane_trsm(Ld[-1], y[-1], trans=True)
-
-    def bwd(xk1, inp):
-        Lk, Mk, yk = inp
-        xk = _lane_trsm(Lk, yk - mm(tr(Mk), xk1), trans=True)
-        return xk, xk
-
-    _, xs = lax.scan(bwd, xn, (Ld[:-1], Ls, y[:-1]), reverse=True)
-    return jnp.concatenate([xs, xn[None]])
 
 
 @jax.custom_batching.custom_vmap

@@ -297,7 +297,7 @@ def _queue_chunk(scen, method, nodes, opts, attitude, widths):
     Returns the Solutions of all C problems and the lane-steps computed."""
     problems, states = jax.vmap(lambda s: _prepare(s, method, nodes, opts, attitude))(scen)
     C = jax.tree.leaves(scen)[0].shape[0]
-    widths = tuple(w for w in dict.fromkeys(min(w, C) for w in widths))
+    widths = tuple(dict.fromkeys(min(w, C) for w in widths))  # distinct, in order
     W = widths[0]
     lanes = jnp.arange(W)
     q = _Queue(_gather(problems, lanes), _gather(states, lanes), lanes, jnp.asarray(W), states,
