@@ -64,7 +64,7 @@ def _parse(argv):
     ap.add_argument("--method", default="trapezoidal")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
                     help="SolverOptions.hessian (default: SolverOptions' default)")
-    ap.add_argument("--linear-solver", default=None, choices=("scan", "cyclic", "lanes"),
+    ap.add_argument("--linear-solver", default=None, choices=("scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, scan)")
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=0)

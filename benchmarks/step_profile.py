@@ -8,7 +8,8 @@ block-tridiagonal solves of :mod:`jaxdetumble.banded` (the sequential block Chol
 ``lax.scan``, the solver's default; block cyclic reduction, ``linear_solver="cyclic"``; the
 block Cholesky written as elementwise operations with the batch as the innermost, vector-lane
 axis, ``linear_solver="lanes"``: the "small factorisations unrolled over vector lanes" of
-issue 5, :func:`jaxdetumble.banded.lane_solve`) and, for comparison on the CPU, LAPACK's banded
+issue 5, :func:`jaxdetumble.banded.lane_solve`; the same as one fused Pallas kernel,
+``linear_solver="fused"``, :mod:`jaxdetumble.banded_kernel`) and, for comparison on the CPU, LAPACK's banded
 Cholesky (``dpbtrf`` and ``dpbtrs`` from scipy, which jax depends on) through
 ``jax.pure_callback``: :func:`lapack_solve`.
 """
@@ -78,6 +79,8 @@ def main(argv=None):
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 64])
     ap.add_argument("--device", choices=["cpu", "gpu"], default="cpu")
     ap.add_argument("--repeats", type=int, default=50)
+    ap.add_argument("--parts", nargs="+", default=None,
+                    help="only the parts whose names contain one of these words (e.g. fused step)")
     args = ap.parse_args(argv)
     if args.device == "cpu":
         jax.config.update("jax_platforms", "cpu")
@@ -91,24 +94,30 @@ def main(argv=None):
     opts = solver.SolverOptions()
     cyclic = solver.SolverOptions(linear_solver="cyclic")
     lanes_opts = solver.SolverOptions(linear_solver="lanes")
+    fused_opts = solver.SolverOptions(linear_solver="fused")
     s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
     D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
     D = D + 1e-3 * jnp.eye(D.shape[-1])  # a damping that makes it positive definite
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2]))
     lanes = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "lanes")[0])
+    fused = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "fused")[0])
     parts = {
         "solver step": (lambda s: solver.step(p, opts, s), (s,)),
         "solver step, linear_solver=\"cyclic\"": (lambda s: solver.step(p, cyclic, s), (s,)),
         "solver step, linear_solver=\"lanes\"": (lambda s: solver.step(p, lanes_opts, s), (s,)),
+        "solver step, linear_solver=\"fused\"": (lambda s: solver.step(p, fused_opts, s), (s,)),
         "Gauss-Newton model": (lambda z, t: _nlp.local_model(p, z, t), (s.Z.z, s.T.z)),
         "model + normal matrix": (lambda z, t: _nlp.local_model(p, z, t).normal(1e4), (s.Z.z, s.T.z)),
         "block Cholesky (scan)": (jax.vmap(banded.cholesky), None),
         "block Cholesky + solve (scan)": (jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0]), None),
         "cyclic reduction solve": (jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]), None),
         "lanes-last Cholesky + solve (banded.lane_solve)": (lanes, None),
+        "fused kernel Cholesky + solve (banded_kernel)": (fused, None),
     }
     if args.device == "cpu":
         parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)
+    if args.parts:
+        parts = {k: v for k, v in parts.items() if any(w in k for w in args.parts)}
     print(f"device {jax.devices()[0]}; paper scenario, trapezoidal, N = 50 (blocks {D.shape})")
     print("| part | B | ms per problem | compile s |\n| --- | --- | --- | --- |")
     for B in args.batch_sizes:
@@ -120,12 +129,12 @@ def main(argv=None):
                 f, a = jax.vmap(f), bat(*a)
             dt, c = _time(f, a, args.repeats)
             print(f"| {name} | {B} | {dt / B * 1e3:.4g} | {c:.1f} |")
-    ref = parts["block Cholesky + solve (scan)"][0](*bat(D, O, r))
-    err = jnp.max(jnp.abs(lanes(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
-    print(f"lanes-last against banded.solve: max |dx| / max |x| = {float(err):.1e}")
-    cyc = parts["cyclic reduction solve"][0](*bat(D, O, r))
-    err = jnp.max(jnp.abs(cyc - ref)) / jnp.max(jnp.abs(ref))
-    print(f"cyclic reduction against banded.solve: max |dx| / max |x| = {float(err):.1e}")
+    ref = jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0])(*bat(D, O, r))
+    for name, f in (("lanes-last", lanes), ("fused kernel", fused), ("cyclic reduction",
+                    jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]))):
+        if any(name in k for k in parts):
+            err = jnp.max(jnp.abs(f(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
+            print(f"{name} against banded.solve: max |dx| / max |x| = {float(err):.1e}")
     if args.device == "cpu":
         err = jnp.max(jnp.abs(lapack_solve(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
         print(f"LAPACK banded against banded.solve: max |dx| / max |x| = {float(err):.1e}")

@@ -21,6 +21,9 @@ and a corner scalar ``c``). Three solvers, all O(n b^3):
   as the innermost axis, each small factorisation written as elementwise operations over it
   (one problem alone uses ``"scan"``), so that an accelerator fuses a block's factorisation into
   a few kernels instead of a batched library call per operation.
+- ``"fused"`` (:mod:`jaxdetumble.banded_kernel`): the sequential block Cholesky as one Pallas
+  (Triton) kernel on NVIDIA GPUs, one thread a problem, every block operation unrolled into
+  scalar arithmetic over the lanes; a solve is one kernel launch. Elsewhere it is the scan.
 
 A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
 which callers test for.
@@ -36,7 +39,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
-METHODS = ("scan", "cyclic", "lanes")
+METHODS = ("scan", "cyclic", "lanes", "fused")
 
 
 def _lane_chol(A):
@@ -192,14 +195,19 @@ def _lanes_vmap(axis_size, in_batched, D, O, R):
 
 def solve_many(D, O, R, method="scan"):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
-    cyclic reduction (``"cyclic"``) or, under ``vmap``, the block Cholesky with the batch as
-    the vector-lane axis (``"lanes"``: :func:`lane_solve`)."""
+    cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
+    vector-lane axis (``"lanes"``: :func:`lane_solve`), or the same as one fused GPU kernel
+    (``"fused"``: :mod:`jaxdetumble.banded_kernel`; the scan where there is no NVIDIA GPU)."""
     if method not in METHODS:
         raise ValueError(f"method={method!r} must be one of {METHODS}")
     if method == "cyclic":
         return cyclic_solve(D, O, R)
     if method == "lanes":
         return _lanes(D, O, R)
+    if method == "fused":
+        from jaxdetumble.banded_kernel import fused_solve
+
+        return fused_solve(D, O, R)
     return cho_solve(cholesky(D, O), R)
 
 

@@ -67,8 +67,10 @@ class SolverOptions:
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
     # The block-tridiagonal solve (:mod:`jaxdetumble.banded`): "scan", the sequential block
     # Cholesky (fastest on the CPU), "cyclic", block cyclic reduction (log2 N batched levels; on
-    # the H200 a step of 1000 problems 8 against 12 ms), or "lanes", the block Cholesky with the
-    # batch as the vector-lane axis under vmap (slower on the CPU and the H200).
+    # the H200 a step of 1000 problems 8 against 12 ms), "lanes", the block Cholesky with the
+    # batch as the vector-lane axis under vmap (slower on the CPU and the H200), or "fused", the
+    # block Cholesky as one Pallas kernel on an NVIDIA GPU (jaxdetumble/banded_kernel.py; the
+    # scan elsewhere).
     linear_solver: str = "scan"
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
