@@ -81,6 +81,8 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=50)
     ap.add_argument("--parts", nargs="+", default=None,
                     help="only the parts whose names contain one of these words (e.g. fused step)")
+    ap.add_argument("--exclude", nargs="+", default=(),
+                    help="leave out the parts whose names contain one of these words")
     args = ap.parse_args(argv)
     if args.device == "cpu":
         jax.config.update("jax_platforms", "cpu")
@@ -118,6 +120,7 @@ def main(argv=None):
         parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)
     if args.parts:
         parts = {k: v for k, v in parts.items() if any(w in k for w in args.parts)}
+    parts = {k: v for k, v in parts.items() if not any(w in k for w in args.exclude)}
     print(f"device {jax.devices()[0]}; paper scenario, trapezoidal, N = 50 (blocks {D.shape})")
     print("| part | B | ms per problem | compile s |\n| --- | --- | --- | --- |")
     for B in args.batch_sizes:
