@@ -1,6 +1,6 @@
 #!/bin/bash
 # The fused kernel's first GPU figures (linear_solver="fused", jaxdetumble/banded_kernel.py), in
-# one device call of at most about 9 minutes, most important first: step_profile of the
+# one device call of at most about 8 minutes, most important first: step_profile of the
 # solver step and the block solves at B = 1, 1000, 4000 (scan, cyclic, fused); the queue at
 # B = 10,000 with the fused kernel (with the FLOP/s and bytes/s ceilings) and with the scan (the
 # tail phases' first GPU figure); the queue at B = 100,000 with the fused kernel.
@@ -17,12 +17,12 @@ bt() {  # bt LIMIT NAME SCHEDULE ARGS...: batch_throughput, B = 10000, N = 50, f
     --results "$OUT/$name.md" >> "$LOG" 2>&1
 }
 echo "== step $(date -u +%T)" >> "$LOG"
-timeout 150 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 4000 --repeats 10 \
+timeout 130 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 4000 --repeats 10 \
   --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
 if grep -q "fused kernel against" "$OUT/step.md"; then
-  bt 140 queue_fused queue --linear-solver fused
-  bt 100 queue queue --no-ceilings
-  bt 130 queue100k_fused queue --batch-sizes 100000 --chunk-size 16384 --linear-solver fused --no-ceilings
+  bt 130 queue_fused queue --linear-solver fused
+  bt 90 queue queue --no-ceilings
+  bt 110 queue100k_fused queue --batch-sizes 100000 --chunk-size 16384 --linear-solver fused --no-ceilings
 else
   echo "== the fused kernel did not run: the scan queue only" >> "$LOG"
   bt 110 queue queue --no-ceilings
