@@ -204,7 +204,7 @@ def solve_many(D, O, R, method="scan"):
         return cyclic_solve(D, O, R)
     if method == "lanes":
         return _lanes(D, O, R)
-    if method == "fused":
+    if method == "fused" and jax.default_backend() == "gpu":
         from jaxdetumble.banded_kernel import fused_solve
 
         return fused_solve(D, O, R)

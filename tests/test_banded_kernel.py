@@ -71,3 +71,9 @@ def test_fused_under_vmap_without_a_gpu_is_the_scan():
     np.testing.assert_array_equal(np.asarray(fused), np.asarray(scan))
     one = banded.solve_many(D[1], O[1], r[1], "fused")
     np.testing.assert_allclose(np.asarray(one), np.asarray(scan[1]), rtol=1e-13, atol=1e-14)
+    # the kernel's vmap rule (lanes last, unbatched operands broadcast), here with the scan
+    # behind it: the matrix of problem 0 shared by three right-hand sides
+    shared = jax.vmap(banded_kernel.fused_solve, in_axes=(None, None, 0))(D[0], O[0], r)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(shared[i]), np.asarray(banded.solve_many(D[0], O[0], r[i])),
+                                   rtol=1e-13, atol=1e-14)
