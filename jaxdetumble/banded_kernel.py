@@ -70,12 +70,27 @@ def _backward(L, inv, v, b):
     return out
 
 
+class _Tile:
+    """``ref[k, i, j, :]`` of a ref whose blocks carry a leading tile index."""
+
+    def __init__(self, ref, tile):
+        self.ref, self.tile, self.shape, self.dtype = ref, tile, ref.shape[len(tile):], ref.dtype
+
+    def __getitem__(self, idx):
+        return self.ref[self.tile + idx]
+
+    def __setitem__(self, idx, value):
+        self.ref[self.tile + idx] = value
+
+
 def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.fori_loop,
-            rsqrt=lax.rsqrt, zeros=jnp.zeros):
+            rsqrt=lax.rsqrt, zeros=jnp.zeros, tile=()):
     """One lane tile. D (n, b, b, T), O (n, b, b, T) (zero past the last block), R and X
     (n, b, m, T); the factors go to Ld (n, b, b, T) (lower triangle) and Ls (n + 1, b, b, T)
-    (``Ls[k] = L[k, k-1]``, zero for k = 0 and k = n). ``fori``, ``rsqrt``, ``zeros`` are replaceable so
-    that tests can run the kernel on numpy arrays (:func:`reference_solve`)."""
+    (``Ls[k] = L[k, k-1]``, zero for k = 0 and k = n). ``tile``: the index of the tile in front of
+    these (``(0,)`` for the kernel's (1, ...) blocks). ``fori``, ``rsqrt``, ``zeros`` are
+    replaceable so that tests can run the kernel on numpy arrays (:func:`reference_solve`)."""
+    D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref = (_Tile(r, tile) for r in (D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref))
     zero = zeros(X_ref.shape[-1:], X_ref.dtype)
     for i in range(b):
         for j in range(b):
@@ -160,6 +175,8 @@ def _scan_solve(D, O, R):
 
 
 def _pallas_solve(D, O, R, interpret):
+    """The kernel over tiles of ``TILE`` lanes, each tile's arrays contiguous: (G, n, b, b, TILE)
+    blocks, so that the kernel's code is the same whatever the batch width."""
     from jax.experimental import pallas as pl
 
     n, b, _, W = D.shape
@@ -171,23 +188,23 @@ def _pallas_solve(D, O, R, interpret):
         O = jnp.concatenate([O, jnp.zeros(O.shape[:-1] + (pad,), O.dtype)], axis=-1)
         R = jnp.concatenate([R, jnp.zeros(R.shape[:-1] + (pad,), R.dtype)], axis=-1)
     O = jnp.concatenate([O, jnp.zeros((1,) + O.shape[1:], O.dtype)])  # O_{n-1} = 0
-    Wp = W + pad
-    spec = lambda *shape: pl.BlockSpec(shape + (TILE,), lambda g: (0,) * len(shape) + (g,))
+    G = (W + pad) // TILE
+    tiles = lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (G, TILE)), -2, 0)
+    spec = lambda *shape: pl.BlockSpec((1,) + shape + (TILE,), lambda g: (g,) + (0,) * (len(shape) + 1))
+    out = lambda *shape: jax.ShapeDtypeStruct((G,) + shape + (TILE,), D.dtype)
     kwargs = {}
     if not interpret:
         from jax.experimental.pallas import triton as plt
         kwargs["compiler_params"] = plt.CompilerParams(num_warps=TILE // 32, num_stages=1)
     X, _, _ = pl.pallas_call(
-        functools.partial(_kernel, n=n, b=b, m=m),
-        out_shape=(jax.ShapeDtypeStruct((n, b, m, Wp), D.dtype),
-                   jax.ShapeDtypeStruct((n, b, b, Wp), D.dtype),
-                   jax.ShapeDtypeStruct((n + 1, b, b, Wp), D.dtype)),
-        grid=(Wp // TILE,),
+        functools.partial(_kernel, n=n, b=b, m=m, tile=(0,)),
+        out_shape=(out(n, b, m), out(n, b, b), out(n + 1, b, b)),
+        grid=(G,),
         in_specs=[spec(n, b, b), spec(n, b, b), spec(n, b, m)],
         out_specs=(spec(n, b, m), spec(n, b, b), spec(n + 1, b, b)),
         interpret=interpret, name="block_tridiagonal_cholesky_solve", **kwargs,
-    )(D, O, R)
-    return X[..., :W]
+    )(tiles(D), tiles(O), tiles(R))
+    return jnp.moveaxis(X, 0, -2).reshape(n, b, m, G * TILE)[..., :W]
 
 
 @jax.custom_batching.custom_vmap

@@ -56,7 +56,7 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     )(*args)
     text = exported.mlir_module()
     assert text.count(f"@{target}") == 1
-    assert "tensor<51x18x18x64xf64>" in text  # lanes padded to whole tiles of 32
+    assert "tensor<2x51x18x18x32xf64>" in text  # lanes padded to whole tiles of 32
     assert exported.out_avals[0].shape == (n, b, 1, W)
 
 
