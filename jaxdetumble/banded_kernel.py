@@ -29,47 +29,6 @@ from jax import lax
 TILE = 32  # problems per kernel instance: one warp, one thread a problem
 
 
-def _chol(S, b, rsqrt):
-    """Cholesky of the lower triangle ``S[(i, j)]`` (i >= j) of a b x b block whose entries are
-    lane vectors: ``(L, inv)`` with ``inv[j] = 1 / L[j, j]``."""
-    L, inv = {}, []
-    for j in range(b):
-        d = S[(j, j)]
-        for k in range(j):
-            d = d - L[(j, k)] * L[(j, k)]
-        r = rsqrt(d)  # NaN where S is not positive definite
-        inv.append(r)
-        L[(j, j)] = d * r
-        for i in range(j + 1, b):
-            v = S[(i, j)]
-            for k in range(j):
-                v = v - L[(i, k)] * L[(j, k)]
-            L[(i, j)] = v * r
-    return L, inv
-
-
-def _forward(L, inv, v, b):
-    """L^-1 v for a lane-vector column ``v`` (list of b)."""
-    out = []
-    for i in range(b):
-        a = v[i]
-        for k in range(i):
-            a = a - L[(i, k)] * out[k]
-        out.append(a * inv[i])
-    return out
-
-
-def _backward(L, inv, v, b):
-    """L^-T v."""
-    out = [None] * b
-    for i in reversed(range(b)):
-        a = v[i]
-        for k in range(i + 1, b):
-            a = a - L[(k, i)] * out[k]
-        out[i] = a * inv[i]
-    return out
-
-
 class _Tile:
     """``ref[k, i, j, :]`` of a ref whose blocks carry a leading tile index."""
 
@@ -84,70 +43,124 @@ class _Tile:
 
 
 def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.fori_loop,
-            rsqrt=lax.rsqrt, zeros=jnp.zeros, tile=()):
+            rsqrt=lax.rsqrt, zeros=jnp.zeros, where=jnp.where, tile=()):
     """One lane tile. D (n, b, b, T), O (n, b, b, T) (zero past the last block), R and X
     (n, b, m, T); the factors go to Ld (n, b, b, T) (lower triangle) and Ls (n + 1, b, b, T)
     (``Ls[k] = L[k, k-1]``, zero for k = 0 and k = n). ``tile``: the index of the tile in front of
-    these (``(0,)`` for the kernel's (1, ...) blocks). ``fori``, ``rsqrt``, ``zeros`` are
-    replaceable so that tests can run the kernel on numpy arrays (:func:`reference_solve`)."""
+    these (``(0,)`` for the kernel's (1, ...) blocks). ``fori``, ``rsqrt``, ``zeros``, ``where``
+    are replaceable so that tests can run the kernel on numpy arrays (:func:`reference_solve`).
+
+    Every loop over a block index is a loop (``fori``), not unrolled: Triton's compile time grows
+    much faster than the code (a fully unrolled 18 x 18 body did not compile in minutes), so the
+    loop bodies are short, work in place in the factor arrays, and mask by index."""
     D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref = (_Tile(r, tile) for r in (D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref))
     zero = zeros(X_ref.shape[-1:], X_ref.dtype)
-    for i in range(b):
+    def clear(i, carry):
         for j in range(b):
             Ls_ref[0, i, j, :] = zero
+        for c in range(m):
+            X_ref[0, i, c, :] = zero  # read as y_{-1} (times M_0 = 0) before it is written
+        return carry
 
-    def forward(k, y_prev):
-        M = [[Ls_ref[k, i, j, :] for j in range(b)] for i in range(b)]
-        S = {}
-        for i in range(b):
-            for j in range(i + 1):
-                s = D_ref[k, i, j, :]
-                for q in range(b):
-                    s = s - M[i][q] * M[j][q]
-                S[(i, j)] = s
-        L, inv = _chol(S, b, rsqrt)
-        for (i, j), v in L.items():
-            Ld_ref[k, i, j, :] = v
-        y = []
-        for c in range(m):
-            rhs = []
-            for i in range(b):
-                a = R_ref[k, i, c, :]
-                for q in range(b):
-                    a = a - M[i][q] * y_prev[q * m + c]
-                rhs.append(a)
-            y.append(_forward(L, inv, rhs, b))
-        for c in range(m):
-            for i in range(b):
-                X_ref[k, i, c, :] = y[c][i]
-        # M_{k+1} = O_k^T L_k^-T: row i of it is L_k^-1 (column i of O_k)
-        for i in range(b):
-            row = _forward(L, inv, [O_ref[k, q, i, :] for q in range(b)], b)
+    fori(0, b, clear, 0)
+
+    def substitute(L_at, get, put, trans):
+        """In place: v <- L^-1 v (``trans``: L^-T v), for v read by ``get(i)``, written by
+        ``put(i, value)``, L by ``L_at(i, j)`` (lower triangle; i, j may be traced)."""
+        def row(ii, carry):
+            i = b - 1 - ii if trans else ii
+            a = get(i)
+            for q in range(b):
+                Lq = L_at(q, i) if trans else L_at(i, q)
+                a = a - where((q > i) if trans else (q < i), Lq * get(q), 0.0)
+            put(i, a / L_at(i, i))
+            return carry
+
+        fori(0, b, row, 0)
+
+    def forward(k, carry):
+        k_prev = k - 1 + (k == 0)
+
+        def s_row(i, carry):  # row i of S = D_k - M M^T (M = Ls[k]) into Ld[k]
+            def acc(q, row):
+                M_iq = Ls_ref[k, i, q, :]
+                return tuple(s - M_iq * Ls_ref[k, j, q, :] for j, s in enumerate(row))
+
+            row = fori(0, b, acc, tuple(D_ref[k, i, j, :] for j in range(b)))
             for j in range(b):
-                Ls_ref[k + 1, i, j, :] = row[j]
-        return tuple(y[c][i] for i in range(b) for c in range(m))
+                Ld_ref[k, i, j, :] = row[j]
+            return carry
 
-    fori(0, n, forward, tuple(zero for _ in range(b * m)))
+        fori(0, b, s_row, 0)
 
-    def backward(kk, x_next):
+        def rhs_row(i, carry):  # r_k - M y_{k-1} into X[k]
+            def acc(q, a):
+                M_iq = Ls_ref[k, i, q, :]
+                return tuple(a[c] - M_iq * X_ref[k_prev, q, c, :] for c in range(m))
+
+            a = fori(0, b, acc, tuple(R_ref[k, i, c, :] for c in range(m)))
+            for c in range(m):
+                X_ref[k, i, c, :] = a[c]
+            return carry
+
+        def cholesky_column(j, carry):  # right-looking, in place in Ld[k] (lower triangle)
+            r = rsqrt(Ld_ref[k, j, j, :])  # NaN where S is not positive definite
+
+            def scale(i, carry):
+                v = Ld_ref[k, i, j, :]
+                Ld_ref[k, i, j, :] = where(i >= j, v * r, v)
+                return carry
+
+            fori(0, b, scale, 0)
+
+            def trailing(i, carry):  # row i: L[i, l] -= L[i, j] L[l, j] for j < l <= i
+                L_ij = Ld_ref[k, i, j, :]
+                for l in range(b):
+                    a = Ld_ref[k, i, l, :]
+                    Ld_ref[k, i, l, :] = where((l > j) & (l <= i), a - L_ij * Ld_ref[k, l, j, :], a)
+                return carry
+
+            fori(0, b, trailing, 0)
+            return carry
+
+        fori(0, b, cholesky_column, 0)
+        L_at = lambda i, j: Ld_ref[k, i, j, :]
+        fori(0, b, rhs_row, 0)
+        for c in range(m):
+            substitute(L_at, lambda i: X_ref[k, i, c, :], lambda i, v: X_ref.__setitem__((k, i, c, slice(None)), v), False)
+
+        def next_m(i, carry):  # row i of M_{k+1} = O_k^T L_k^-T: L_k^-1 (column i of O_k)
+            for q in range(b):
+                Ls_ref[k + 1, i, q, :] = O_ref[k, q, i, :]
+            substitute(L_at, lambda p: Ls_ref[k + 1, i, p, :],
+                       lambda p, v: Ls_ref.__setitem__((k + 1, i, p, slice(None)), v), False)
+            return carry
+
+        return fori(0, b, next_m, carry)
+
+    fori(0, n, forward, 0)
+
+    def backward(kk, carry):
         k = n - 1 - kk
-        L = {(i, j): Ld_ref[k, i, j, :] for i in range(b) for j in range(i + 1)}
-        inv = [1.0 / L[(j, j)] for j in range(b)]
-        x = []
-        for c in range(m):
-            v = []
-            for i in range(b):
-                a = X_ref[k, i, c, :]
-                for q in range(b):  # - (M_{k+1}^T x_{k+1})_i
-                    a = a - Ls_ref[k + 1, q, i, :] * x_next[q * m + c]
-                v.append(a)
-            x.append(_backward(L, inv, v, b))
-        for c in range(m):
-            for i in range(b):
-                X_ref[k, i, c, :] = x[c][i]
-        return tuple(x[c][i] for i in range(b) for c in range(m))
+        k_next = k + 1 - (k == n - 1)  # x_{k+1}, read times M_{k+1} (0 for the last block)
 
-    fori(0, n, backward, tuple(zero for _ in range(b * m)))
+        def v_row(i, carry):  # y_k - M_{k+1}^T x_{k+1}, in place in X[k]
+            def acc(q, a):
+                M_qi = Ls_ref[k + 1, q, i, :]
+                return tuple(a[c] - M_qi * X_ref[k_next, q, c, :] for c in range(m))
+
+            a = fori(0, b, acc, tuple(X_ref[k, i, c, :] for c in range(m)))
+            for c in range(m):
+                X_ref[k, i, c, :] = a[c]
+            return carry
+
+        fori(0, b, v_row, 0)
+        for c in range(m):
+            substitute(lambda i, j: Ld_ref[k, i, j, :], lambda i: X_ref[k, i, c, :],
+                       lambda i, a: X_ref.__setitem__((k, i, c, slice(None)), a), True)
+        return carry
+
+    fori(0, n, backward, 0)
 
 
 def lane_kernel_solve(D, O, R, interpret=None):
@@ -240,5 +253,5 @@ def reference_solve(D, O, R):
 
     with np.errstate(invalid="ignore", divide="ignore"):
         _kernel(np.asarray(D), O, np.asarray(R), X, Ld, Ls, n=n, b=b, m=m, fori=fori,
-                rsqrt=lambda d: 1.0 / np.sqrt(d), zeros=np.zeros)
+                rsqrt=lambda d: 1.0 / np.sqrt(d), zeros=np.zeros, where=np.where)
     return X

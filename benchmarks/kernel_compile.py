@@ -1,0 +1,94 @@
+"""Compile the fused kernel (``jaxdetumble/banded_kernel.py``) for an NVIDIA GPU without one.
+
+    pip install triton   # not a project dependency; only this check needs it
+    python -m benchmarks.kernel_compile [--blocks 51] [--block-size 18] [--rhs 1] [--arch 90]
+
+Lowers the Pallas kernel to Triton IR with jax (as ``jax.export`` for CUDA does), compiles that
+IR with the installed Triton to a cubin for ``sm_<arch>``, and prints the compile time and the
+kernel's registers, stack and local memory (``cuobjdump -res-usage``): whether the kernel
+compiles at all, how long the GPU machine will spend on it, and whether it spills. (jax's own
+Triton, which compiles the kernel on the GPU machine, may be another version.)
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import os
+import re
+import subprocess
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+
+
+def triton_ir(n, b, m, W=64):
+    """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped)."""
+    from jax.experimental import pallas as pl
+
+    from jaxdetumble import banded_kernel
+
+    orig = pl.pallas_call
+
+    def debug_call(*a, **k):
+        return orig(*a, **{**k, "debug": True})
+
+    args = (jnp.ones((n, b, b, W)), jnp.zeros((n - 1, b, b, W)), jnp.ones((n, b, m, W)))
+    out = io.StringIO()
+    pl.pallas_call = debug_call
+    try:
+        with contextlib.redirect_stdout(out):
+            jax.export.export(
+                jax.jit(lambda D, O, R: banded_kernel.lane_kernel_solve(D, O, R, interpret=False)),
+                platforms=["cuda"],
+                disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
+            )(*args)
+    finally:
+        pl.pallas_call = orig
+    s = out.getvalue()
+    s = s[s.index("The Triton module for pallas_call"):]
+    s = s[s.index("\n") + 1:]
+    s = s[:s.rfind("\n}") + 2].replace(" [unknown]", "")
+    s = re.sub(r' "[^"\n]*"\(#loc\d*\)', "", s)
+    s = re.sub(r" loc\([^)]*\)", "", s)
+    s = re.sub(r"\(#loc\d*\)", "", s)
+    s = re.sub(r"^#loc.*$", "", s, flags=re.M)
+    return re.sub(r"#loc\d*", "", s) + "\n"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--blocks", type=int, default=51)
+    ap.add_argument("--block-size", type=int, default=18)
+    ap.add_argument("--rhs", type=int, default=1)
+    ap.add_argument("--arch", type=int, default=90)
+    args = ap.parse_args(argv)
+    jax.config.update("jax_enable_x64", True)
+    import triton
+    from triton.backends.compiler import GPUTarget
+
+    from jaxdetumble import banded_kernel
+
+    text = triton_ir(args.blocks, args.block_size, args.rhs)
+    with tempfile.TemporaryDirectory() as d:
+        src = os.path.join(d, "kernel.ttir")
+        open(src, "w").write(text)
+        t0 = time.perf_counter()
+        kernel = triton.compile(src, target=GPUTarget("cuda", args.arch, 32),
+                                options={"num_warps": banded_kernel.TILE // 32, "num_stages": 1})
+        dt = time.perf_counter() - t0
+        cubin = os.path.join(d, "kernel.cubin")
+        open(cubin, "wb").write(kernel.asm["cubin"])
+        tool = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "cuobjdump")
+        usage = subprocess.run([tool, "-res-usage", cubin], capture_output=True, text=True).stdout
+    res = re.search(r"REG:\d+ STACK:\d+ SHARED:\d+ LOCAL:\d+", usage)
+    print(f"triton {triton.__version__}, sm_{args.arch}, blocks {args.blocks} of {args.block_size}, "
+          f"{args.rhs} right-hand side(s): IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
+          f"{res.group(0) if res else usage.strip()}")
+
+
+if __name__ == "__main__":
+    main()
