@@ -7,13 +7,15 @@
     y_k = L_k^-1 (r_k - M_k y_{k-1}),  x_k = L_k^-T (y_k - M_{k+1}^T x_{k+1}),
 
 but written as one Pallas kernel with the batch as the vector-lane axis: every block entry is a
-vector over ``TILE`` problems (one GPU thread each), every 18 x 18 factorisation, triangular solve
-and product is unrolled into scalar arithmetic, and the ``n`` blocks are two loops inside the
-kernel. A solve is then one kernel launch that reads ``D``, ``O`` and ``r`` once (and its own
-factors once more), where the scan solve launches a few library kernels for each of its ``3 n``
-dependent steps (on the H200 that latency, not arithmetic, is most of a narrow solver step;
-benchmarks/RESULTS.md). On the GPU the kernel is compiled by Triton; elsewhere it runs in
-Pallas's interpreter (correct, slow: for tests; the CPU default stays ``"scan"``).
+vector over ``TILE`` problems (one GPU thread each), and the blocks, their rows and columns are
+loops inside the kernel (the factors kept in place in global memory, which each thread reads
+back only for its own lane). A solve is then one kernel launch that reads ``D``, ``O`` and ``r``
+once (and its own factors), where the scan solve launches a few library kernels for each of its
+``3 n`` dependent steps (on the H200 that latency, not arithmetic, is most of a narrow solver
+step; benchmarks/RESULTS.md). On an NVIDIA GPU the kernel is compiled by Triton
+(``benchmarks/kernel_compile.py`` compiles it without a GPU); elsewhere ``"fused"`` is the scan
+solve. Tests run the kernel's arithmetic on numpy (:func:`reference_solve`) and the kernel in
+Pallas's interpreter at small block sizes.
 
 A failed factorisation (not positive definite) gives non-finite entries, as in ``banded``.
 """
@@ -55,6 +57,7 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.for
     loop bodies are short, work in place in the factor arrays, and mask by index."""
     D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref = (_Tile(r, tile) for r in (D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref))
     zero = zeros(X_ref.shape[-1:], X_ref.dtype)
+
     def clear(i, carry):
         for j in range(b):
             Ls_ref[0, i, j, :] = zero
@@ -169,8 +172,8 @@ def lane_kernel_solve(D, O, R, interpret=None):
 
     ``interpret=None`` (the default): the Triton kernel where the computation runs on an NVIDIA
     GPU, the scan solve of :mod:`jaxdetumble.banded` elsewhere (chosen when lowering, by
-    ``lax.platform_dependent``); ``True``: the kernel in Pallas's interpreter (tests, small b
-    only: it unrolls the whole kernel); ``False``: the Triton kernel."""
+    ``lax.platform_dependent``); ``True``: the kernel in Pallas's interpreter (tests, at small
+    block sizes: slow); ``False``: the Triton kernel."""
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
             return _scan_solve(D, O, R)
