@@ -1,6 +1,6 @@
 """The fused block-tridiagonal Cholesky kernel (linear_solver="fused") without a GPU: its
-arithmetic at full block size on numpy, the Pallas kernel itself in the interpreter at small
-block size, and its lowering to one Triton kernel for CUDA."""
+arithmetic on numpy, the Pallas kernel itself in the interpreter, and its lowering to one
+Triton kernel for CUDA."""
 
 import jax
 import jax.numpy as jnp
@@ -34,11 +34,12 @@ def test_kernel_arithmetic_at_full_block_size():
     np.testing.assert_allclose(np.delete(x, 3, axis=-1), np.delete(X, 3, axis=-1), rtol=1e-11, atol=1e-12)
 
 
-@pytest.mark.parametrize("n", [1, 2, 5])
-def test_pallas_kernel_in_the_interpreter(n):
-    """The Pallas kernel itself (interpreter, 3 x 3 blocks): 37 lanes, so the last tile is
-    padded; every lane against its dense solve."""
-    D, O, R, X = _lanes_batch(n, 3, 37, 1, 20 + n)
+@pytest.mark.parametrize("n, b, W, m", [(1, 3, 37, 1), (2, 3, 37, 1), (5, 3, 37, 1), (3, 18, 5, 2)])
+def test_pallas_kernel_in_the_interpreter(n, b, W, m):
+    """The Pallas kernel itself (interpreter): 3 x 3 blocks on 37 lanes (the last tile padded),
+    and the full 18 x 18 blocks with two right-hand sides (the free-T solve); every lane against
+    its dense solve."""
+    D, O, R, X = _lanes_batch(n, b, W, m, 20 + n)
     x = banded_kernel.lane_kernel_solve(jnp.asarray(D), jnp.asarray(O), jnp.asarray(R), interpret=True)
     assert x.shape == X.shape
     np.testing.assert_allclose(np.asarray(x), X, rtol=1e-11, atol=1e-12)
