@@ -22,8 +22,8 @@ and a corner scalar ``c``). Three solvers, all O(n b^3):
   (one problem alone uses ``"scan"``), so that an accelerator fuses a block's factorisation into
   a few kernels instead of a batched library call per operation.
 - ``"fused"`` (:mod:`jaxdetumble.banded_kernel`): the sequential block Cholesky as one Pallas
-  (Triton) kernel on NVIDIA GPUs, one thread a problem, every block operation unrolled into
-  scalar arithmetic over the lanes; a solve is one kernel launch. Elsewhere it is the scan.
+  (Triton) kernel on NVIDIA GPUs, one thread a problem, the blocks and their rows and columns
+  loops inside the kernel; a solve is one kernel launch. Elsewhere it is the scan.
 
 A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
 which callers test for.
@@ -188,8 +188,14 @@ def _lanes(D, O, R):
 
 @_lanes.def_vmap
 def _lanes_vmap(axis_size, in_batched, D, O, R):
+    return lanes_last_vmap(lane_solve, axis_size, in_batched, D, O, R)
+
+
+def lanes_last_vmap(lane_fn, axis_size, in_batched, D, O, R):
+    """The ``custom_vmap`` rule of a solve whose batched form ``lane_fn`` takes its operands
+    lanes last: the batch axis moved last (unbatched operands broadcast), and back."""
     last = lambda a, b: jnp.moveaxis(a, 0, -1) if b else jnp.broadcast_to(a[..., None], a.shape + (axis_size,))
-    X = lane_solve(*(last(a, b) for a, b in zip((D, O, R), in_batched)))
+    X = lane_fn(*(last(a, b) for a, b in zip((D, O, R), in_batched)))
     return jnp.moveaxis(X, -1, 0), True
 
 

@@ -67,16 +67,30 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.for
 
     fori(0, b, clear, 0)
 
-    def substitute(L_at, get, put, trans):
-        """In place: v <- L^-1 v (``trans``: L^-T v), for v read by ``get(i)``, written by
-        ``put(i, value)``, L by ``L_at(i, j)`` (lower triangle; i, j may be traced)."""
+    def substitute(L_at, ref, at, trans):
+        """In place: v <- L^-1 v (``trans``: L^-T v) for the vector v whose entry i is
+        ``ref[at(i)]``, L read by ``L_at(i, j)`` (lower triangle; i, j may be traced)."""
         def row(ii, carry):
             i = b - 1 - ii if trans else ii
-            a = get(i)
+            a = ref[at(i)]
             for q in range(b):
                 Lq = L_at(q, i) if trans else L_at(i, q)
-                a = a - where((q > i) if trans else (q < i), Lq * get(q), 0.0)
-            put(i, a / L_at(i, i))
+                a = a - where((q > i) if trans else (q < i), Lq * ref[at(q)], 0.0)
+            ref[at(i)] = a / L_at(i, i)
+            return carry
+
+        fori(0, b, row, 0)
+
+    def minus_product(k, init, M_at, src):
+        """X[k, i, c] <- init(i, c) - sum_q M_at(i, q) X[src, q, c], row by row."""
+        def row(i, carry):
+            def acc(q, a):
+                M_iq = M_at(i, q)
+                return tuple(a[c] - M_iq * X_ref[src, q, c, :] for c in range(m))
+
+            a = fori(0, b, acc, tuple(init(i, c) for c in range(m)))
+            for c in range(m):
+                X_ref[k, i, c, :] = a[c]
             return carry
 
         fori(0, b, row, 0)
@@ -95,16 +109,6 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.for
             return carry
 
         fori(0, b, s_row, 0)
-
-        def rhs_row(i, carry):  # r_k - M y_{k-1} into X[k]
-            def acc(q, a):
-                M_iq = Ls_ref[k, i, q, :]
-                return tuple(a[c] - M_iq * X_ref[k_prev, q, c, :] for c in range(m))
-
-            a = fori(0, b, acc, tuple(R_ref[k, i, c, :] for c in range(m)))
-            for c in range(m):
-                X_ref[k, i, c, :] = a[c]
-            return carry
 
         def cholesky_column(j, carry):  # right-looking, in place in Ld[k] (lower triangle)
             r = rsqrt(Ld_ref[k, j, j, :])  # NaN where S is not positive definite
@@ -128,15 +132,15 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.for
 
         fori(0, b, cholesky_column, 0)
         L_at = lambda i, j: Ld_ref[k, i, j, :]
-        fori(0, b, rhs_row, 0)
+        # y_k = L_k^-1 (r_k - M_k y_{k-1}), in X[k]
+        minus_product(k, lambda i, c: R_ref[k, i, c, :], lambda i, q: Ls_ref[k, i, q, :], k_prev)
         for c in range(m):
-            substitute(L_at, lambda i: X_ref[k, i, c, :], lambda i, v: X_ref.__setitem__((k, i, c, slice(None)), v), False)
+            substitute(L_at, X_ref, lambda i: (k, i, c, slice(None)), False)
 
         def next_m(i, carry):  # row i of M_{k+1} = O_k^T L_k^-T: L_k^-1 (column i of O_k)
             for q in range(b):
                 Ls_ref[k + 1, i, q, :] = O_ref[k, q, i, :]
-            substitute(L_at, lambda p: Ls_ref[k + 1, i, p, :],
-                       lambda p, v: Ls_ref.__setitem__((k + 1, i, p, slice(None)), v), False)
+            substitute(L_at, Ls_ref, lambda p: (k + 1, i, p, slice(None)), False)
             return carry
 
         return fori(0, b, next_m, carry)
@@ -147,20 +151,10 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.for
         k = n - 1 - kk
         k_next = k + 1 - (k == n - 1)  # x_{k+1}, read times M_{k+1} (0 for the last block)
 
-        def v_row(i, carry):  # y_k - M_{k+1}^T x_{k+1}, in place in X[k]
-            def acc(q, a):
-                M_qi = Ls_ref[k + 1, q, i, :]
-                return tuple(a[c] - M_qi * X_ref[k_next, q, c, :] for c in range(m))
-
-            a = fori(0, b, acc, tuple(X_ref[k, i, c, :] for c in range(m)))
-            for c in range(m):
-                X_ref[k, i, c, :] = a[c]
-            return carry
-
-        fori(0, b, v_row, 0)
+        # x_k = L_k^-T (y_k - M_{k+1}^T x_{k+1}), in place in X[k]
+        minus_product(k, lambda i, c: X_ref[k, i, c, :], lambda i, q: Ls_ref[k + 1, q, i, :], k_next)
         for c in range(m):
-            substitute(lambda i, j: Ld_ref[k, i, j, :], lambda i: X_ref[k, i, c, :],
-                       lambda i, a: X_ref.__setitem__((k, i, c, slice(None)), a), True)
+            substitute(lambda i, j: Ld_ref[k, i, j, :], X_ref, lambda i: (k, i, c, slice(None)), True)
         return carry
 
     fori(0, n, backward, 0)
@@ -233,9 +227,9 @@ def fused_solve(D, O, R):
 
 @fused_solve.def_vmap
 def _fused_vmap(axis_size, in_batched, D, O, R):
-    last = lambda a, b: jnp.moveaxis(a, 0, -1) if b else jnp.broadcast_to(a[..., None], a.shape + (axis_size,))
-    X = lane_kernel_solve(*(last(a, b) for a, b in zip((D, O, R), in_batched)))
-    return jnp.moveaxis(X, -1, 0), True
+    from jaxdetumble.banded import lanes_last_vmap
+
+    return lanes_last_vmap(lane_kernel_solve, axis_size, in_batched, D, O, R)
 
 
 def reference_solve(D, O, R):

@@ -24,7 +24,7 @@ def _lanes_batch(n, b, W, m, seed):
 
 
 def test_kernel_arithmetic_at_full_block_size():
-    """The kernel's unrolled 18 x 18 arithmetic (run on numpy arrays) against dense solves, two
+    """The kernel's 18 x 18 arithmetic (run on numpy arrays) against dense solves, two
     right-hand sides; an indefinite block in one lane makes that lane, and only it, non-finite."""
     D, O, R, X = _lanes_batch(5, 18, 6, 2, 0)
     np.testing.assert_allclose(banded_kernel.reference_solve(D, O, R), X, rtol=1e-11, atol=1e-12)
