@@ -9,9 +9,9 @@
 #   bash benchmarks/gpu_run.sh 2      part 2: MJX at B = 1, 64, 1024, then --hessian auto with
 #                                     queue, refill and queue + cyclic reduction
 #   bash benchmarks/gpu_run.sh quick  the first three steps of part 1 (about 6.5 minutes)
-#   bash benchmarks/gpu_run.sh fused  the fused kernel (linear_solver="fused"), at most about 10
+#   bash benchmarks/gpu_run.sh fused  the fused kernel (linear_solver="fused"), at most about 9
 #                                     minutes: step_profile of the solver step and the block
-#                                     solves at B = 1 and 4000 (scan, fused); the queue at
+#                                     solves at B = 1, 1000, 4000 (scan, fused); the queue at
 #                                     B = 10,000 with the fused kernel (with the ceilings), at
 #                                     B = 100,000 with it, and at 10,000 with the scan
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
@@ -34,12 +34,10 @@ bt() {  # bt LIMIT NAME SCHEDULE ARGS...: batch_throughput, B = 10000, N = 50, f
 }
 if [ "$PART" = fused ]; then
   echo "== step $(date -u +%T)" >> "$LOG"
-  # each program that holds the kernel compiles it (about 25 s on the CPU box's Triton,
-  # benchmarks/kernel_compile.py): step_profile compiles it 4 times, the queue once a phase
-  timeout 170 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
+  timeout 120 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 4000 --repeats 10 \
     --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
   if grep -q "fused kernel against" "$OUT/step.md"; then
-    bt 170 queue_fused queue --linear-solver fused
+    bt 150 queue_fused queue --linear-solver fused
     bt 150 queue100k_fused queue --batch-sizes 100000 --chunk-size 16384 --linear-solver fused --no-ceilings
     bt 90 queue queue --no-ceilings
   else

@@ -25,7 +25,7 @@ import jax
 import jax.numpy as jnp
 
 
-def triton_ir(n, b, m, W=64):
+def triton_ir(n, b, m, B=64):
     """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped)."""
     from jax.experimental import pallas as pl
 
@@ -36,13 +36,13 @@ def triton_ir(n, b, m, W=64):
     def debug_call(*a, **k):
         return orig(*a, **{**k, "debug": True})
 
-    args = (jnp.ones((n, b, b, W)), jnp.zeros((n - 1, b, b, W)), jnp.ones((n, b, m, W)))
+    args = (jnp.ones((B, n, b, b)), jnp.zeros((B, n - 1, b, b)), jnp.ones((B, n, b, m)))
     out = io.StringIO()
     pl.pallas_call = debug_call
     try:
         with contextlib.redirect_stdout(out):
             jax.export.export(
-                jax.jit(lambda D, O, R: banded_kernel.lane_kernel_solve(D, O, R, interpret=False)),
+                jax.jit(lambda D, O, R: banded_kernel.kernel_solve(D, O, R, interpret=False)),
                 platforms=["cuda"],
                 disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
             )(*args)
@@ -50,7 +50,7 @@ def triton_ir(n, b, m, W=64):
         pl.pallas_call = orig
     s = out.getvalue()
     s = s[s.index("The Triton module for pallas_call"):]
-    s = s[s.index("\n") + 1:]
+    s = s[s.index("module @"):]
     s = s[:s.rfind("\n}") + 2].replace(" [unknown]", "")
     s = re.sub(r' "[^"\n]*"\(#loc\d*\)', "", s)
     s = re.sub(r" loc\([^)]*\)", "", s)
@@ -78,7 +78,7 @@ def main(argv=None):
         open(src, "w").write(text)
         t0 = time.perf_counter()
         kernel = triton.compile(src, target=GPUTarget("cuda", args.arch, 32),
-                                options={"num_warps": banded_kernel.TILE // 32, "num_stages": 1})
+                                options={"num_warps": banded_kernel.NUM_WARPS, "num_stages": 1})
         dt = time.perf_counter() - t0
         cubin = os.path.join(d, "kernel.cubin")
         open(cubin, "wb").write(kernel.asm["cubin"])

@@ -1,23 +1,32 @@
-"""The block-tridiagonal Cholesky solve as one fused kernel (Pallas), one GPU thread a problem.
+"""The block-tridiagonal Cholesky solve as one fused kernel (Pallas), one GPU program a problem.
 
-``linear_solver="fused"`` (:func:`fused_solve`, under ``vmap``). The same recursion as
-:func:`jaxdetumble.banded.cholesky` / :func:`~jaxdetumble.banded.cho_solve`,
+``linear_solver="fused"`` (:func:`fused_solve`, under ``vmap``). The recursion of
+:func:`jaxdetumble.banded.cholesky` / :func:`~jaxdetumble.banded.cho_solve`, written with the
+inverse factors ``W_k = L_k^-1``,
 
-    S_k = D_k - M_k M_k^T,  L_k L_k^T = S_k,  M_{k+1} = O_k^T L_k^-T   (M_k = L[k, k-1]),
-    y_k = L_k^-1 (r_k - M_k y_{k-1}),  x_k = L_k^-T (y_k - M_{k+1}^T x_{k+1}),
+    S_k = D_k - M_k M_k^T,  L_k L_k^T = S_k,  M_{k+1} = O_k^T W_k^T  (M_k = L[k, k-1]),
+    y_k = W_k (r_k - M_k y_{k-1}),  x_k = W_k^T (y_k - M_{k+1}^T x_{k+1}),
 
-but written as one Pallas kernel with the batch as the vector-lane axis: every block entry is a
-vector over ``TILE`` problems (one GPU thread each), and the blocks, their rows and columns are
-loops inside the kernel (the factors kept in place in global memory, which each thread reads
-back only for its own lane). A solve is then one kernel launch that reads ``D``, ``O`` and ``r``
-once (and its own factors), where the scan solve launches a few library kernels for each of its
-``3 n`` dependent steps (on the H200 that latency, not arithmetic, is most of a narrow solver
-step; benchmarks/RESULTS.md). On an NVIDIA GPU the kernel is compiled by Triton
-(``benchmarks/kernel_compile.py`` compiles it without a GPU); elsewhere ``"fused"`` is the scan
-solve. Tests run the kernel's arithmetic on numpy (:func:`reference_solve`) and the kernel in
-Pallas's interpreter at small block sizes.
+as one Pallas kernel in which one program (4 warps) solves one problem:
 
-A failed factorisation (not positive definite) gives non-finite entries, as in ``banded``.
+- every block is a 32 x 32 register tile (the 18 x 18 blocks padded with an identity), so the
+  products ``M M^T`` and ``W O`` are matrix products (fp64 tensor-core MMA on the H100/H200);
+- ``L_k`` and ``W_k`` come out of one loop of ``b`` rank-one updates: column ``j`` of the reduced
+  ``S`` is column ``j`` of ``L`` over its root pivot, and ``W <- E_j^-1 W`` with
+  ``E_j = I + (l_j - e_j) e_j^T`` (``L = E_0 E_1 ... E_{b-1}``), so no triangular solve is left;
+- ``W_k`` and ``M_{k+1}`` are written to global memory for the backward pass.
+
+A solve is then one launch that reads ``D``, ``O`` and ``r`` once, where the scan solve launches
+a few library kernels for each of its ``3 n`` dependent steps (on the H100 at B = 4000 the scan
+solve is 4.6 of an 8.1 us step per problem; benchmarks/RESULTS.md). The first kernel (session 9:
+one GPU thread a problem, 32 problems a warp) was correct but latency-bound: 25 ms a solve, slower
+than the scan at B = 1 and 4000. On an NVIDIA GPU the kernel is compiled by Triton
+(``benchmarks/kernel_compile.py`` compiles it without a GPU: about 2 s, 164 registers, no
+spills); elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the
+kernel in Pallas's interpreter.
+
+A failed factorisation (not positive definite) gives non-finite entries, as in ``banded``; they
+stay in their own problem.
 """
 
 from __future__ import annotations
@@ -28,146 +37,70 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-TILE = 32  # problems per kernel instance: one warp, one thread a problem
+TILE = 32  # the register tile of one block: blocks up to 32 x 32
+NUM_WARPS = 4  # a program's warps (164 registers a thread at 4: 3 programs an H100 SM)
 
 
-class _Tile:
-    """``ref[k, i, j, :]`` of a ref whose blocks carry a leading tile index."""
-
-    def __init__(self, ref, tile):
-        self.ref, self.tile, self.shape, self.dtype = ref, tile, ref.shape[len(tile):], ref.dtype
-
-    def __getitem__(self, idx):
-        return self.ref[self.tile + idx]
-
-    def __setitem__(self, idx, value):
-        self.ref[self.tile + idx] = value
+def _matvec(A, v, trans=False):
+    """``A v`` (``A^T v``) for a narrow ``v`` (TILE, m), as a broadcast product and a sum."""
+    if trans:
+        return jnp.sum(A[:, :, None] * v[:, None, :], axis=0)
+    return jnp.sum(A[:, :, None] * v[None, :, :], axis=1)
 
 
-def _kernel(D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref, *, n, b, m, fori=lax.fori_loop,
-            rsqrt=lax.rsqrt, zeros=jnp.zeros, where=jnp.where, tile=()):
-    """One lane tile. D (n, b, b, T), O (n, b, b, T) (zero past the last block), R and X
-    (n, b, m, T); the factors go to Ld (n, b, b, T) (lower triangle) and Ls (n + 1, b, b, T)
-    (``Ls[k] = L[k, k-1]``, zero for k = 0 and k = n). ``tile``: the index of the tile in front of
-    these (``(0,)`` for the kernel's (1, ...) blocks). ``fori``, ``rsqrt``, ``zeros``, ``where``
-    are replaceable so that tests can run the kernel on numpy arrays (:func:`reference_solve`).
+def _matmul(A, B):
+    return jnp.dot(A, B, precision=lax.Precision.HIGHEST)
 
-    Every loop over a block index is a loop (``fori``), not unrolled: Triton's compile time grows
-    much faster than the code (a fully unrolled 18 x 18 body did not compile in minutes), so the
-    loop bodies are short, work in place in the factor arrays, and mask by index."""
-    D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref = (_Tile(r, tile) for r in (D_ref, O_ref, R_ref, X_ref, Ld_ref, Ls_ref))
-    zero = zeros(X_ref.shape[-1:], X_ref.dtype)
 
-    def clear(i, carry):
-        for j in range(b):
-            Ls_ref[0, i, j, :] = zero
-        for c in range(m):
-            X_ref[0, i, c, :] = zero  # read as y_{-1} (times M_0 = 0) before it is written
-        return carry
-
-    fori(0, b, clear, 0)
-
-    def substitute(L_at, ref, at, trans):
-        """In place: v <- L^-1 v (``trans``: L^-T v) for the vector v whose entry i is
-        ``ref[at(i)]``, L read by ``L_at(i, j)`` (lower triangle; i, j may be traced)."""
-        def row(ii, carry):
-            i = b - 1 - ii if trans else ii
-            a = ref[at(i)]
-            for q in range(b):
-                Lq = L_at(q, i) if trans else L_at(i, q)
-                a = a - where((q > i) if trans else (q < i), Lq * ref[at(q)], 0.0)
-            ref[at(i)] = a / L_at(i, i)
-            return carry
-
-        fori(0, b, row, 0)
-
-    def minus_product(k, init, M_at, src):
-        """X[k, i, c] <- init(i, c) - sum_q M_at(i, q) X[src, q, c], row by row."""
-        def row(i, carry):
-            def acc(q, a):
-                M_iq = M_at(i, q)
-                return tuple(a[c] - M_iq * X_ref[src, q, c, :] for c in range(m))
-
-            a = fori(0, b, acc, tuple(init(i, c) for c in range(m)))
-            for c in range(m):
-                X_ref[k, i, c, :] = a[c]
-            return carry
-
-        fori(0, b, row, 0)
+def _kernel(D_ref, O_ref, R_ref, X_ref, W_ref, M_ref, *, n, b):
+    """One problem: D, O (1, n, P, P) (``O_{n-1} = 0``), R and X (1, n, P, m), P = TILE; out
+    W (1, n, P, P) (``W_k = L_k^-1``) and M (1, n + 1, P, P) (``M_k = L[k, k-1]``, M_0 unused)."""
+    P, m, dtype = D_ref.shape[-1], R_ref.shape[-1], D_ref.dtype
+    i1 = lax.broadcasted_iota(jnp.int32, (P,), 0)
+    rows = lax.broadcasted_iota(jnp.int32, (P, P), 0)
+    cols = lax.broadcasted_iota(jnp.int32, (P, P), 1)
 
     def forward(k, carry):
-        k_prev = k - 1 + (k == 0)
+        M, y_prev = carry
+        S = D_ref[0, k] - _matmul(M, M.T)
 
-        def s_row(i, carry):  # row i of S = D_k - M M^T (M = Ls[k]) into Ld[k]
-            def acc(q, row):
-                M_iq = Ls_ref[k, i, q, :]
-                return tuple(s - M_iq * Ls_ref[k, j, q, :] for j, s in enumerate(row))
+        def column(j, c):  # L's column j from the reduced S; W <- E_j^-1 W
+            S, W = c
+            s = jnp.sum(jnp.where(cols == j, S, 0.0), axis=1)
+            r = lax.rsqrt(jnp.sum(jnp.where(i1 == j, s, 0.0)))  # NaN if S is not positive definite
+            l = jnp.where(i1 >= j, s * r, 0.0)
+            w = jnp.sum(jnp.where(rows == j, W, 0.0), axis=0)  # row j of W
+            u = l * r - jnp.where(i1 == j, r, 0.0)  # (l_j - e_j) / L_jj
+            return S - l[:, None] * l[None, :], W - u[:, None] * w[None, :]
 
-            row = fori(0, b, acc, tuple(D_ref[k, i, j, :] for j in range(b)))
-            for j in range(b):
-                Ld_ref[k, i, j, :] = row[j]
-            return carry
+        _, W = lax.fori_loop(0, b, column, (S, jnp.where(rows == cols, 1.0, 0.0).astype(dtype)))
+        W_ref[0, k] = W
+        M_next = _matmul(W, O_ref[0, k]).T
+        M_ref[0, k + 1] = M_next
+        y = _matvec(W, R_ref[0, k] - _matvec(M, y_prev))
+        X_ref[0, k] = y
+        return M_next, y
 
-        fori(0, b, s_row, 0)
+    lax.fori_loop(0, n, forward, (jnp.zeros((P, P), dtype), jnp.zeros((P, m), dtype)))
 
-        def cholesky_column(j, carry):  # right-looking, in place in Ld[k] (lower triangle)
-            r = rsqrt(Ld_ref[k, j, j, :])  # NaN where S is not positive definite
-
-            def scale(i, carry):
-                v = Ld_ref[k, i, j, :]
-                Ld_ref[k, i, j, :] = where(i >= j, v * r, v)
-                return carry
-
-            fori(0, b, scale, 0)
-
-            def trailing(i, carry):  # row i: L[i, l] -= L[i, j] L[l, j] for j < l <= i
-                L_ij = Ld_ref[k, i, j, :]
-                for l in range(b):
-                    a = Ld_ref[k, i, l, :]
-                    Ld_ref[k, i, l, :] = where((l > j) & (l <= i), a - L_ij * Ld_ref[k, l, j, :], a)
-                return carry
-
-            fori(0, b, trailing, 0)
-            return carry
-
-        fori(0, b, cholesky_column, 0)
-        L_at = lambda i, j: Ld_ref[k, i, j, :]
-        # y_k = L_k^-1 (r_k - M_k y_{k-1}), in X[k]
-        minus_product(k, lambda i, c: R_ref[k, i, c, :], lambda i, q: Ls_ref[k, i, q, :], k_prev)
-        for c in range(m):
-            substitute(L_at, X_ref, lambda i: (k, i, c, slice(None)), False)
-
-        def next_m(i, carry):  # row i of M_{k+1} = O_k^T L_k^-T: L_k^-1 (column i of O_k)
-            for q in range(b):
-                Ls_ref[k + 1, i, q, :] = O_ref[k, q, i, :]
-            substitute(L_at, Ls_ref, lambda p: (k + 1, i, p, slice(None)), False)
-            return carry
-
-        return fori(0, b, next_m, carry)
-
-    fori(0, n, forward, 0)
-
-    def backward(kk, carry):
+    def backward(kk, x_next):
         k = n - 1 - kk
-        k_next = k + 1 - (k == n - 1)  # x_{k+1}, read times M_{k+1} (0 for the last block)
+        x = _matvec(W_ref[0, k], X_ref[0, k] - _matvec(M_ref[0, k + 1], x_next, trans=True), trans=True)
+        X_ref[0, k] = x
+        return x
 
-        # x_k = L_k^-T (y_k - M_{k+1}^T x_{k+1}), in place in X[k]
-        minus_product(k, lambda i, c: X_ref[k, i, c, :], lambda i, q: Ls_ref[k + 1, q, i, :], k_next)
-        for c in range(m):
-            substitute(lambda i, j: Ld_ref[k, i, j, :], X_ref, lambda i: (k, i, c, slice(None)), True)
-        return carry
-
-    fori(0, n, backward, 0)
+    lax.fori_loop(0, n, backward, jnp.zeros((P, m), dtype))
 
 
-def lane_kernel_solve(D, O, R, interpret=None):
-    """Solve H X = R for a batch, lanes last: D (n, b, b, W), O (n - 1, b, b, W),
-    R (n, b, m, W) -> X (n, b, m, W).
+def kernel_solve(D, O, R, interpret=None):
+    """Solve H X = R for a batch: D (B, n, b, b), O (B, n - 1, b, b), R (B, n, b, m) -> X.
 
     ``interpret=None`` (the default): the Triton kernel where the computation runs on an NVIDIA
     GPU, the scan solve of :mod:`jaxdetumble.banded` elsewhere (chosen when lowering, by
-    ``lax.platform_dependent``); ``True``: the kernel in Pallas's interpreter (tests, at small
-    block sizes: slow); ``False``: the Triton kernel."""
+    ``lax.platform_dependent``) and for blocks larger than ``TILE``; ``True``: the kernel in
+    Pallas's interpreter (tests); ``False``: the Triton kernel."""
+    if D.shape[-1] > TILE:
+        return _scan_solve(D, O, R)
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
             return _scan_solve(D, O, R)
@@ -179,76 +112,47 @@ def lane_kernel_solve(D, O, R, interpret=None):
 def _scan_solve(D, O, R):
     from jaxdetumble.banded import cho_solve, cholesky
 
-    first = lambda a: jnp.moveaxis(a, -1, 0)
-    X = jax.vmap(lambda D, O, R: cho_solve(cholesky(D, O), R))(first(D), first(O), first(R))
-    return jnp.moveaxis(X, 0, -1)
+    return jax.vmap(lambda D, O, R: cho_solve(cholesky(D, O), R))(D, O, R)
 
 
 def _pallas_solve(D, O, R, interpret):
-    """The kernel over tiles of ``TILE`` lanes, each tile's arrays contiguous: (G, n, b, b, TILE)
-    blocks, so that the kernel's code is the same whatever the batch width."""
+    """The kernel over the batch, one program a problem, blocks padded to TILE x TILE (an
+    identity in the padding of D), right sides to a power of two of at least 2 columns."""
     from jax.experimental import pallas as pl
 
-    n, b, _, W = D.shape
-    m = R.shape[2]
-    pad = -W % TILE
-    if pad:  # padding lanes: identity systems
-        eye = jnp.broadcast_to(jnp.eye(b, dtype=D.dtype)[None, :, :, None], (n, b, b, pad))
-        D = jnp.concatenate([D, eye], axis=-1)
-        O = jnp.concatenate([O, jnp.zeros(O.shape[:-1] + (pad,), O.dtype)], axis=-1)
-        R = jnp.concatenate([R, jnp.zeros(R.shape[:-1] + (pad,), R.dtype)], axis=-1)
-    O = jnp.concatenate([O, jnp.zeros((1,) + O.shape[1:], O.dtype)])  # O_{n-1} = 0
-    G = (W + pad) // TILE
-    tiles = lambda a: jnp.moveaxis(a.reshape(a.shape[:-1] + (G, TILE)), -2, 0)
-    spec = lambda *shape: pl.BlockSpec((1,) + shape + (TILE,), lambda g: (g,) + (0,) * (len(shape) + 1))
-    out = lambda *shape: jax.ShapeDtypeStruct((G,) + shape + (TILE,), D.dtype)
+    B, n, b, _ = D.shape
+    m = R.shape[-1]
+    mp = max(2, 1 << (m - 1).bit_length())
+    pad = lambda a, *shape: jnp.pad(a, [(0, s - d) for d, s in zip(a.shape, a.shape[:1] + shape)])
+    D = pad(D, n, TILE, TILE) + jnp.diag((jnp.arange(TILE) >= b).astype(D.dtype))[None, None]
+    O = pad(O, n, TILE, TILE)  # O_{n-1} = 0
+    R = pad(R, n, TILE, mp)
+    spec = lambda *shape: pl.BlockSpec((1,) + shape, lambda g: (g,) + (0,) * len(shape))
+    out = lambda *shape: jax.ShapeDtypeStruct((B,) + shape, D.dtype)
     kwargs = {}
     if not interpret:
         from jax.experimental.pallas import triton as plt
-        kwargs["compiler_params"] = plt.CompilerParams(num_warps=TILE // 32, num_stages=1)
+
+        kwargs["compiler_params"] = plt.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
     X, _, _ = pl.pallas_call(
-        functools.partial(_kernel, n=n, b=b, m=m, tile=(0,)),
-        out_shape=(out(n, b, m), out(n, b, b), out(n + 1, b, b)),
-        grid=(G,),
-        in_specs=[spec(n, b, b), spec(n, b, b), spec(n, b, m)],
-        out_specs=(spec(n, b, m), spec(n, b, b), spec(n + 1, b, b)),
+        functools.partial(_kernel, n=n, b=b),
+        out_shape=(out(n, TILE, mp), out(n, TILE, TILE), out(n + 1, TILE, TILE)),
+        grid=(B,),
+        in_specs=[spec(n, TILE, TILE), spec(n, TILE, TILE), spec(n, TILE, mp)],
+        out_specs=(spec(n, TILE, mp), spec(n, TILE, TILE), spec(n + 1, TILE, TILE)),
         interpret=interpret, name="block_tridiagonal_cholesky_solve", **kwargs,
-    )(tiles(D), tiles(O), tiles(R))
-    return jnp.moveaxis(X, 0, -2).reshape(n, b, m, G * TILE)[..., :W]
+    )(D, O, R)
+    return X[:, :, :b, :m]
 
 
 @jax.custom_batching.custom_vmap
 def fused_solve(D, O, R):
     """``"fused"``: H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by the fused kernel;
-    under ``vmap`` the batch is its lane axis (one problem alone is a batch of one)."""
-    X = lane_kernel_solve(D[..., None], O[..., None], R[..., None])
-    return X[..., 0]
+    under ``vmap`` one program a problem (one problem alone is a batch of one)."""
+    return kernel_solve(D[None], O[None], R[None])[0]
 
 
 @fused_solve.def_vmap
 def _fused_vmap(axis_size, in_batched, D, O, R):
-    from jaxdetumble.banded import lanes_last_vmap
-
-    return lanes_last_vmap(lane_kernel_solve, axis_size, in_batched, D, O, R)
-
-
-def reference_solve(D, O, R):
-    """The kernel's arithmetic run eagerly on numpy arrays (Python loops for the kernel's loops):
-    the same lanes-last arguments as :func:`lane_kernel_solve`, one tile of any width. For
-    tests, which check it against dense solves without a GPU and without the interpreter."""
-    import numpy as np
-
-    n, b, _, W = D.shape
-    m = R.shape[2]
-    O = np.concatenate([O, np.zeros((1,) + O.shape[1:])])
-    X, Ld, Ls = np.zeros((n, b, m, W)), np.zeros((n, b, b, W)), np.zeros((n + 1, b, b, W))
-
-    def fori(lo, hi, body, carry):
-        for k in range(lo, hi):
-            carry = body(k, carry)
-        return carry
-
-    with np.errstate(invalid="ignore", divide="ignore"):
-        _kernel(np.asarray(D), O, np.asarray(R), X, Ld, Ls, n=n, b=b, m=m, fori=fori,
-                rsqrt=lambda d: 1.0 / np.sqrt(d), zeros=np.zeros, where=np.where)
-    return X
+    full = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
+    return kernel_solve(*(full(a, bt) for a, bt in zip((D, O, R), in_batched))), True
