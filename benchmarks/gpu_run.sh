@@ -12,8 +12,8 @@
 #   bash benchmarks/gpu_run.sh fused  the fused kernel (linear_solver="fused"), at most about 9
 #                                     minutes: step_profile of the solver step and the block
 #                                     solves at B = 1, 1000, 4000 (scan, fused); the queue at
-#                                     B = 10,000 with the fused kernel (with the ceilings), at
-#                                     B = 100,000 with it, and at 10,000 with the scan
+#                                     B = 10,000 with the fused kernel (with the ceilings) and
+#                                     with the scan, then at B = 100,000 with the fused kernel
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -38,8 +38,8 @@ if [ "$PART" = fused ]; then
     --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
   if grep -q "fused kernel against" "$OUT/step.md"; then
     bt 150 queue_fused queue --linear-solver fused
-    bt 150 queue100k_fused queue --batch-sizes 100000 --chunk-size 16384 --linear-solver fused --no-ceilings
     bt 90 queue queue --no-ceilings
+    bt 150 queue100k_fused queue --batch-sizes 100000 --chunk-size 16384 --linear-solver fused --no-ceilings
   else
     echo "== the fused kernel did not run: the scan queue only" >> "$LOG"
     bt 110 queue queue --no-ceilings
