@@ -14,6 +14,8 @@
 #                                     solves at B = 1, 1000, 4000 (scan, fused); the queue at
 #                                     B = 10,000 with the fused kernel (with the ceilings) and
 #                                     with the scan, then at B = 100,000 with the fused kernel
+#   bash benchmarks/gpu_run.sh fusedq step_profile at B = 1 and 4000, then the fused queue at
+#                                     B = 10,000 (about 4 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -32,6 +34,13 @@ bt() {  # bt LIMIT NAME SCHEDULE ARGS...: batch_throughput, B = 10000, N = 50, f
     --schedules "$schedule" --chunk-size 10000 --repeats 0 --ipopt-samples 0 "$@" \
     --results "$OUT/$name.md" >> "$LOG" 2>&1
 }
+if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short device budgets)
+  echo "== step $(date -u +%T)" >> "$LOG"
+  timeout 100 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
+    --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
+  grep -q "fused kernel against" "$OUT/step.md" && bt 150 queue_fused queue --linear-solver fused --no-ceilings
+  ls -la "$OUT"; exit 0
+fi
 if [ "$PART" = fused ]; then
   echo "== step $(date -u +%T)" >> "$LOG"
   timeout 120 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 4000 --repeats 10 \
