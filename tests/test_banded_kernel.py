@@ -75,3 +75,52 @@ def test_fused_under_vmap_without_a_gpu_is_the_scan():
     for i in range(3):
         np.testing.assert_allclose(np.asarray(shared[i]), np.asarray(banded.solve_many(D[0], O[0], r[i])),
                                    rtol=1e-13, atol=1e-14)
+
+
+def test_kernel_on_the_solvers_normal_matrix():
+    """On the paper problem's badly conditioned Gauss-Newton matrix (N = 50, 51 blocks of
+    18 x 18, at the initial guess, lightly damped; condition number about 4e7) the kernel's
+    solution satisfies the system to a small backward error and agrees with the scan's block
+    Cholesky to the conditioning (the inverse factors cost accuracy: a backward error about 2e-14
+    where the scan's is 4e-16)."""
+    import jaxdetumble as jd
+    from jaxdetumble import nlp as _nlp
+    from jaxdetumble import solver
+
+    sc = jd.load_scenario("paper")
+    p = _nlp.build_nlp(sc, "trapezoidal", 50)
+    s = solver.init(p, *_nlp.initial_guess(p, sc), solver.SolverOptions())
+    D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
+    D = D + 1e-3 * jnp.eye(D.shape[-1])[None]
+    r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2] + (1,)))
+    x = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True)[0]).reshape(-1)
+    ref = np.asarray(banded.solve_many(D, O, r)).reshape(-1)
+    H = np.asarray(banded.to_dense(D, O))
+    backward = np.abs(H @ x - np.asarray(r).reshape(-1)).max() / (np.abs(H).max() * np.abs(x).max())
+    assert backward < 1e-12
+    eps_cond = np.finfo(float).eps * np.linalg.cond(H)
+    assert np.abs(x - ref).max() / np.abs(ref).max() < 100 * eps_cond
+
+
+def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
+    """The solver with linear_solver="fused" running the kernel itself (Pallas's interpreter,
+    as if on a GPU): the paper problem alone and three Monte-Carlo samples under vmap (the
+    kernel's vmap rule) take the same steps to the same optima as with the scan."""
+    import functools
+
+    import jaxdetumble as jd
+
+    monkeypatch.setattr(banded.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(banded_kernel, "kernel_solve", functools.partial(banded_kernel.kernel_solve, interpret=True))
+    sc = jd.load_scenario("paper")
+    # max_iterations: an options value of its own, so no program compiled without the kernel is reused
+    fused, scan = (jd.SolverOptions(linear_solver=m, max_iterations=499) for m in ("fused", "scan"))
+    a, b = jd.solve(sc, options=fused), jd.solve(sc, options=scan)
+    assert bool(a.converged) and int(a.stats.gn_iterations) == int(b.stats.gn_iterations)
+    np.testing.assert_allclose(float(a.cost), float(b.cost), rtol=1e-12)
+    x0 = jd.sample_initial_states(sc, 3, 1)
+    A = jd.solve_batch(sc, x0, options=fused, schedule="vmap")
+    B = jd.solve_batch(sc, x0, options=scan, schedule="vmap")
+    assert np.asarray(A.converged).all()
+    np.testing.assert_array_equal(np.asarray(A.stats.gn_iterations), np.asarray(B.stats.gn_iterations))
+    np.testing.assert_allclose(np.asarray(A.cost), np.asarray(B.cost), rtol=1e-10)
