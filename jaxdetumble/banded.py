@@ -22,8 +22,8 @@ and a corner scalar ``c``). Three solvers, all O(n b^3):
   (one problem alone uses ``"scan"``), so that an accelerator fuses a block's factorisation into
   a few kernels instead of a batched library call per operation.
 - ``"fused"`` (:mod:`jaxdetumble.banded_kernel`): the sequential block Cholesky as one Pallas
-  (Triton) kernel on NVIDIA GPUs, one thread a problem, the blocks and their rows and columns
-  loops inside the kernel; a solve is one kernel launch. Elsewhere it is the scan.
+  (Triton) kernel on NVIDIA GPUs, one program a problem, each block a register tile, with the
+  inverse factors; a solve is one kernel launch. Elsewhere it is the scan.
 
 A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
 which callers test for.
