@@ -14,14 +14,17 @@ as one Pallas kernel in which one program (4 warps) solves one problem:
 - ``L_k`` and ``W_k`` come out of one loop of ``b`` rank-one updates: column ``j`` of the reduced
   ``S`` is column ``j`` of ``L`` over its root pivot, and ``W <- E_j^-1 W`` with
   ``E_j = I + (l_j - e_j) e_j^T`` (``L = E_0 E_1 ... E_{b-1}``), so no triangular solve is left;
-- ``W_k`` and ``M_{k+1}`` are written to global memory for the backward pass.
+- ``W_k`` and ``M_{k+1}`` are written to global memory for the backward pass and for one step
+  of iterative refinement (the residual ``r - H x`` solved with the same factors), which brings
+  the backward error of the inverse factors (about 50 times the scan's, 2e-14 on the solver's
+  badly conditioned matrix) down to the scan's (4e-16).
 
 A solve is then one launch that reads ``D``, ``O`` and ``r`` once, where the scan solve launches
 a few library kernels for each of its ``3 n`` dependent steps (on the H100 at B = 4000 the scan
 solve is 4.6 of an 8.1 us step per problem; benchmarks/RESULTS.md). The first kernel (session 9:
 one GPU thread a problem, 32 problems a warp) was correct but latency-bound: 25 ms a solve, slower
 than the scan at B = 1 and 4000. On an NVIDIA GPU the kernel is compiled by Triton
-(``benchmarks/kernel_compile.py`` compiles it without a GPU: about 2 s, 164 registers, no
+(``benchmarks/kernel_compile.py`` compiles it without a GPU: about 3 s, 128 registers, no
 spills); elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the
 kernel in Pallas's interpreter.
 
@@ -38,7 +41,7 @@ import jax.numpy as jnp
 from jax import lax
 
 TILE = 32  # the register tile of one block: blocks up to 32 x 32
-NUM_WARPS = 4  # a program's warps (164 registers a thread at 4: 3 programs an H100 SM)
+NUM_WARPS = 4  # a program's warps (128 registers a thread at 4: 4 programs an H100 SM)
 
 
 def _matvec(A, v, trans=False):
@@ -52,9 +55,10 @@ def _matmul(A, B):
     return jnp.dot(A, B, precision=lax.Precision.HIGHEST)
 
 
-def _kernel(D_ref, O_ref, R_ref, X_ref, W_ref, M_ref, *, n, b):
+def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b):
     """One problem: D, O (1, n, P, P) (``O_{n-1} = 0``), R and X (1, n, P, m), P = TILE; out
-    W (1, n, P, P) (``W_k = L_k^-1``) and M (1, n + 1, P, P) (``M_k = L[k, k-1]``, M_0 unused)."""
+    also Y (1, n, P, m) (the forward recursion's y), W (1, n, P, P) (``W_k = L_k^-1``) and
+    M (1, n + 1, P, P) (``M_k = L[k, k-1]``, ``M_0 = 0``)."""
     P, m, dtype = D_ref.shape[-1], R_ref.shape[-1], D_ref.dtype
     i1 = lax.broadcasted_iota(jnp.int32, (P,), 0)
     rows = lax.broadcasted_iota(jnp.int32, (P, P), 0)
@@ -78,18 +82,35 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, W_ref, M_ref, *, n, b):
         M_next = _matmul(W, O_ref[0, k]).T
         M_ref[0, k + 1] = M_next
         y = _matvec(W, R_ref[0, k] - _matvec(M, y_prev))
-        X_ref[0, k] = y
+        Y_ref[0, k] = y
         return M_next, y
 
+    M_ref[0, 0] = jnp.zeros((P, P), dtype)  # read by the refinement
     lax.fori_loop(0, n, forward, (jnp.zeros((P, P), dtype), jnp.zeros((P, m), dtype)))
 
-    def backward(kk, x_next):
-        k = n - 1 - kk
-        x = _matvec(W_ref[0, k], X_ref[0, k] - _matvec(M_ref[0, k + 1], x_next, trans=True), trans=True)
-        X_ref[0, k] = x
-        return x
+    def backward(add):
+        def body(kk, x_next):  # x_k = W_k^T (y_k - M_{k+1}^T x_{k+1}), into X (or added to it)
+            k = n - 1 - kk
+            x = _matvec(W_ref[0, k], Y_ref[0, k] - _matvec(M_ref[0, k + 1], x_next, trans=True), trans=True)
+            X_ref[0, k] = X_ref[0, k] + x if add else x
+            return x
 
-    lax.fori_loop(0, n, backward, jnp.zeros((P, m), dtype))
+        lax.fori_loop(0, n, body, jnp.zeros((P, m), dtype))
+
+    backward(False)
+
+    # One step of iterative refinement, with the factors in hand: the inverse factors cost
+    # about 50 times the scan's backward error; the residual's solve removes it.
+    def refine(k, y_prev):  # y_k of the residual r_k - (H x)_k
+        x_at = lambda i: jnp.where((i >= 0) & (i < n), X_ref[0, jnp.clip(i, 0, n - 1)], 0.0)
+        Hx = (_matvec(D_ref[0, k], x_at(k)) + _matvec(O_ref[0, k], x_at(k + 1))
+              + _matvec(O_ref[0, jnp.maximum(k - 1, 0)], x_at(k - 1), trans=True))
+        y = _matvec(W_ref[0, k], R_ref[0, k] - Hx - _matvec(M_ref[0, k], y_prev))
+        Y_ref[0, k] = y
+        return y
+
+    lax.fori_loop(0, n, refine, jnp.zeros((P, m), dtype))
+    backward(True)
 
 
 def kernel_solve(D, O, R, interpret=None):
@@ -134,12 +155,12 @@ def _pallas_solve(D, O, R, interpret):
         from jax.experimental.pallas import triton as plt
 
         kwargs["compiler_params"] = plt.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
-    X, _, _ = pl.pallas_call(
+    X, _, _, _ = pl.pallas_call(
         functools.partial(_kernel, n=n, b=b),
-        out_shape=(out(n, TILE, mp), out(n, TILE, TILE), out(n + 1, TILE, TILE)),
+        out_shape=(out(n, TILE, mp), out(n, TILE, mp), out(n, TILE, TILE), out(n + 1, TILE, TILE)),
         grid=(B,),
         in_specs=[spec(n, TILE, TILE), spec(n, TILE, TILE), spec(n, TILE, mp)],
-        out_specs=(spec(n, TILE, mp), spec(n, TILE, TILE), spec(n + 1, TILE, TILE)),
+        out_specs=(spec(n, TILE, mp), spec(n, TILE, mp), spec(n, TILE, TILE), spec(n + 1, TILE, TILE)),
         interpret=interpret, name="block_tridiagonal_cholesky_solve", **kwargs,
     )(D, O, R)
     return X[:, :, :b, :m]

@@ -80,9 +80,9 @@ def test_fused_under_vmap_without_a_gpu_is_the_scan():
 def test_kernel_on_the_solvers_normal_matrix():
     """On the paper problem's badly conditioned Gauss-Newton matrix (N = 50, 51 blocks of
     18 x 18, at the initial guess, lightly damped; condition number about 4e7) the kernel's
-    solution satisfies the system to a small backward error and agrees with the scan's block
-    Cholesky to the conditioning (the inverse factors cost accuracy: a backward error about 2e-14
-    where the scan's is 4e-16)."""
+    solution satisfies the system to the scan's backward error (4e-16; without the kernel's
+    refinement step the inverse factors give 2e-14) and agrees with the scan's block Cholesky to
+    the conditioning."""
     import jaxdetumble as jd
     from jaxdetumble import nlp as _nlp
     from jaxdetumble import solver
@@ -97,9 +97,9 @@ def test_kernel_on_the_solvers_normal_matrix():
     ref = np.asarray(banded.solve_many(D, O, r)).reshape(-1)
     H = np.asarray(banded.to_dense(D, O))
     backward = np.abs(H @ x - np.asarray(r).reshape(-1)).max() / (np.abs(H).max() * np.abs(x).max())
-    assert backward < 1e-12
+    assert backward < 1e-15
     eps_cond = np.finfo(float).eps * np.linalg.cond(H)
-    assert np.abs(x - ref).max() / np.abs(ref).max() < 100 * eps_cond
+    assert np.abs(x - ref).max() / np.abs(ref).max() < 10 * eps_cond
 
 
 def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
