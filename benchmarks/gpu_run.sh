@@ -34,18 +34,20 @@ bt() {  # bt LIMIT NAME SCHEDULE ARGS...: batch_throughput, B = 10000, N = 50, f
     --schedules "$schedule" --chunk-size 10000 --repeats 0 --ipopt-samples 0 "$@" \
     --results "$OUT/$name.md" >> "$LOG" 2>&1
 }
-if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short device budgets)
+fused_step() {  # fused_step LIMIT SIZES...: step_profile of the step and the solves, scan and
+  # fused; succeeds if the fused kernel ran
+  local limit=$1; shift
   echo "== step $(date -u +%T)" >> "$LOG"
-  timeout 100 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
+  timeout "$limit" python3 -m benchmarks.step_profile --device gpu --batch-sizes "$@" --repeats 10 \
     --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
-  grep -q "fused kernel against" "$OUT/step.md" && bt 150 queue_fused queue --linear-solver fused --no-ceilings
+  grep -q "fused kernel against" "$OUT/step.md"
+}
+if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short device budgets)
+  fused_step 100 1 4000 && bt 150 queue_fused queue --linear-solver fused --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = fused ]; then
-  echo "== step $(date -u +%T)" >> "$LOG"
-  timeout 120 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 1000 4000 --repeats 10 \
-    --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
-  if grep -q "fused kernel against" "$OUT/step.md"; then
+  if fused_step 120 1 1000 4000; then
     bt 150 queue_fused queue --linear-solver fused
     bt 90 queue queue --no-ceilings
     bt 150 queue100k_fused queue --batch-sizes 100000 --chunk-size 16384 --linear-solver fused --no-ceilings

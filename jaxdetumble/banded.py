@@ -188,14 +188,8 @@ def _lanes(D, O, R):
 
 @_lanes.def_vmap
 def _lanes_vmap(axis_size, in_batched, D, O, R):
-    return lanes_last_vmap(lane_solve, axis_size, in_batched, D, O, R)
-
-
-def lanes_last_vmap(lane_fn, axis_size, in_batched, D, O, R):
-    """The ``custom_vmap`` rule of a solve whose batched form ``lane_fn`` takes its operands
-    lanes last: the batch axis moved last (unbatched operands broadcast), and back."""
     last = lambda a, b: jnp.moveaxis(a, 0, -1) if b else jnp.broadcast_to(a[..., None], a.shape + (axis_size,))
-    X = lane_fn(*(last(a, b) for a, b in zip((D, O, R), in_batched)))
+    X = lane_solve(*(last(a, b) for a, b in zip((D, O, R), in_batched)))
     return jnp.moveaxis(X, -1, 0), True
 
 
@@ -210,7 +204,7 @@ def solve_many(D, O, R, method="scan"):
         return cyclic_solve(D, O, R)
     if method == "lanes":
         return _lanes(D, O, R)
-    if method == "fused" and jax.default_backend() == "gpu":
+    if method == "fused":
         from jaxdetumble.banded_kernel import fused_solve
 
         return fused_solve(D, O, R)

@@ -131,9 +131,9 @@ def kernel_solve(D, O, R, interpret=None):
 
 
 def _scan_solve(D, O, R):
-    from jaxdetumble.banded import cho_solve, cholesky
+    from jaxdetumble.banded import solve_many
 
-    return jax.vmap(lambda D, O, R: cho_solve(cholesky(D, O), R))(D, O, R)
+    return jax.vmap(solve_many)(D, O, R)
 
 
 def _pallas_solve(D, O, R, interpret):

@@ -110,7 +110,6 @@ def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
 
     import jaxdetumble as jd
 
-    monkeypatch.setattr(banded.jax, "default_backend", lambda: "gpu")
     monkeypatch.setattr(banded_kernel, "kernel_solve", functools.partial(banded_kernel.kernel_solve, interpret=True))
     sc = jd.load_scenario("paper")
     # max_iterations: an options value of its own, so no program compiled without the kernel is reused
