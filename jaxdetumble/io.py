@@ -30,6 +30,8 @@ def summary(solution) -> dict:
         "max_defect": float(st.max_defect),
         "max_bound_violation": float(st.max_bound_violation),
         "stationarity": float(st.stationarity),
+        # nodes with some component of each group on a bound (Solution.active_bound_counts)
+        "active_bound_nodes": {k: int(v) for k, v in solution.active_bound_counts().items()},
     }
 
 
@@ -39,7 +41,7 @@ def save_solution(solution, directory, extra_arrays: dict | None = None, stem="s
     out.mkdir(parents=True, exist_ok=True)
     arrays = {k: np.asarray(getattr(solution, k)) for k in
               ("t", "T", "states", "controls", "disturbance", "cost", "status", "multipliers",
-               "quaternions", "angular_velocity")}
+               "bound_multipliers", "active_bounds", "quaternions", "angular_velocity")}
     for k in SCENARIO_FIELDS + OPTIONAL_FIELDS:
         v = getattr(solution.scenario, k)
         if v is not None:

@@ -45,6 +45,7 @@ from jaxdetumble.batch import SCHEDULES, BatchSolution, BatchSolver, Problems, p
 from jaxdetumble.dynamics import world_inertia
 from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
+from jaxdetumble.solution import active_bound_counts
 from jaxdetumble.solve import check_solve_args
 from jaxdetumble.solver import HESSIANS, SolverOptions
 from jaxdetumble.status import Status
@@ -253,7 +254,8 @@ def _concatenate_tables(tables) -> dict:
 
 def _chunk_arrays(a, b, sol: BatchSolution, verify_cols: dict) -> dict:
     arrays = dict(index=np.arange(a, b), T=sol.T, cost=sol.cost, status=sol.status,
-                  converged=sol.converged, multipliers=sol.multipliers)
+                  converged=sol.converged, multipliers=sol.multipliers,
+                  active_bounds=sol.active_bounds)
     arrays.update({k: getattr(sol, k) for k in _TRAJECTORY})
     arrays.update({f"stats_{k}": getattr(sol.stats, k) for k in _STATS})
     arrays.update({f"scenario_{f}": np.asarray(getattr(sol.scenario, f))
@@ -293,6 +295,9 @@ def _table(chunk: dict) -> dict:
     cols["peak_torque"] = np.max(np.linalg.norm(dis[..., 3:], axis=-1), axis=-1)
     for k in _STATS:
         cols[k] = chunk[f"stats_{k}"]
+    if "active_bounds" in chunk:  # chunk files written before the field existed lack it
+        for g, v in active_bound_counts(chunk["active_bounds"]).items():
+            cols[f"active_{g}"] = v
     for k in sorted(chunk):
         if k.startswith("sim_"):
             cols.update(_flat_columns(k, chunk[k]))

@@ -26,6 +26,18 @@ class SolveStats:
     barrier: jax.Array  # final barrier parameter
 
 
+BOUND_GROUPS = ("position", "attitude", "velocity", "rate", "force", "torque")
+
+
+def active_bound_counts(active_bounds) -> dict:
+    """:meth:`Solution.active_bound_counts` of an ``active_bounds`` array (..., n, 18 or 19)."""
+    act = np.asarray(active_bounds) != 0
+    a = act.shape[-1] - 15  # attitude entries: 3 (psi) or 4 (quaternion)
+    edges = np.cumsum([0, 3, a, 3, 3, 3, 3])
+    return {g: act[..., lo:hi].any(axis=-1).sum(axis=-1)
+            for g, lo, hi in zip(BOUND_GROUPS, edges[:-1], edges[1:], strict=True)}
+
+
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
 class Solution:
@@ -58,6 +70,9 @@ class Solution:
     stats: SolveStats
     multipliers: jax.Array  # (nodes, n_c) defect multipliers (cost per SI unit of defect)
     bound_multipliers: jax.Array  # (nodes + 1, 18 or 19) z_l - z_u of the [x, u] box, cost units
+    # (nodes + 1, 18 or 19) int8: -1 on its lower bound, +1 on its upper bound, 0 off the bounds
+    # (and for the fixed boundary values): the active set the KKT point and its derivatives hold
+    active_bounds: jax.Array
     scenario: object  # the Scenario that was solved
     quaternions: jax.Array  # (nodes + 1, 4) attitude quaternion [w, x, y, z], body -> inertial
     angular_velocity: jax.Array  # (nodes + 1, 3) omega, inertial frame (rad/s)
@@ -72,6 +87,13 @@ class Solution:
     def message(self) -> str:
         """The readable status (for an unbatched solution)."""
         return self.status_enum.message
+
+    def active_bound_counts(self) -> dict:
+        """For each group of the ``[x, u]`` box -- ``"position"``, ``"attitude"`` (psi, or the
+        quaternion), ``"velocity"``, ``"rate"`` (psidot, or omega), ``"force"``, ``"torque"`` --
+        the number of nodes at which some component of the group is on a bound (``(B,)`` for
+        a batch)."""
+        return active_bound_counts(self.active_bounds)
 
     @property
     def peak_force(self):

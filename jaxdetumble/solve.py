@@ -93,6 +93,13 @@ def _solve(scenario, method, nodes, options, attitude="euler"):
     return solution_from_state(problem, scenario, state), problem, state
 
 
+def _active_signs(problem, held):
+    """-1 / +1 where a free variable is held on its lower / upper bound (int8, block layout)."""
+    free = problem.upper > problem.lower
+    sign = jnp.where(held.upper, 1, jnp.where(held.lower, -1, 0))
+    return jnp.where(free, sign, 0).astype(jnp.int8)
+
+
 def solution_from_state(problem, scenario, state) -> Solution:
     """The public :class:`Solution` of a final :class:`SolverState` (traceable, vmappable).
 
@@ -123,6 +130,7 @@ def solution_from_state(problem, scenario, state) -> Solution:
         status=state.status, converged=state.status == int(Status.CONVERGED), stats=stats,
         multipliers=point.lam * problem.cost_scale / problem.defect_scale[None],
         bound_multipliers=tr.states_controls_dual(point.nu * problem.cost_scale / problem.scale[None]),
+        active_bounds=tr.states_controls_dual(_active_signs(problem, held)),
         scenario=scenario,
         quaternions=tr.form.quaternions(X, model),
         angular_velocity=tr.form.angular_velocities(X, model),

@@ -14,6 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from jaxdetumble.solution import BOUND_GROUPS
 from jaxdetumble.status import Status
 
 if TYPE_CHECKING:
@@ -96,8 +97,9 @@ def write_report(result: StudyResult) -> dict:
     lines += ["", "## Percentiles (converged samples)", ""]
     lines += _md_table(["quantity"] + [f"p{p}" for p in PERCENTILES] + ["mean"],
                        percentiles(t, cols, conv))
-    lines += ["", "Units: cost N^2 s (+ s for w1 T), T s, force N, torque N m, momenta SI.", "",
-              "## Plots", ""]
+    lines += ["", "Units: cost N^2 s (+ s for w1 T), T s, force N, torque N m, momenta SI."]
+    lines += _active_bounds_section(t, conv)
+    lines += ["", "## Plots", ""]
     lines += [f"![{p.stem}](plots/{p.name})" for p in files.values()]
     lines += ["", "## Files", "", "- `samples.csv`: one row per sample; `trajectories.npz`: "
               "t, T, states, controls, disturbance; `chunks/`: everything per chunk (incl. "
@@ -105,6 +107,26 @@ def write_report(result: StudyResult) -> dict:
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return {"report": path, **files}
+
+
+def _active_bounds_section(table: dict, conv) -> list[str]:
+    """Which bounds of the box bind at the optimum, and what they cost the solver: per group,
+    the converged samples with a node on a bound and the Gauss-Newton steps with and without."""
+    groups = [g for g in BOUND_GROUPS if f"active_{g}" in table]
+    conv = np.asarray(conv, bool)
+    if not groups or not conv.any():
+        return []
+    its = np.asarray(table["gn_iterations"])[conv]
+    rows = []
+    for g in groups:
+        nodes = np.asarray(table[f"active_{g}"])[conv]
+        on = nodes > 0
+        mean = lambda a: f"{a.mean():.1f}" if a.size else "--"  # noqa: E731
+        rows.append([g, f"{int(on.sum())} ({100 * on.mean():.1f} %)", mean(nodes[on]),
+                     mean(its[on]), mean(its[~on])])
+    return ["", "## Active bounds (converged samples)", "",
+            *_md_table(["bound group", "samples with a node on a bound", "nodes on a bound (mean, those samples)",
+                        "GN steps (mean), with", "GN steps (mean), without"], rows)]
 
 
 def _summary_column(name):

@@ -50,6 +50,17 @@ def test_study_writes_table_trajectories_report(study, scenario):
         "samples_00000000_00000004.npz", "samples_00000004_00000006.npz"]
     report = (study / "report.md").read_text()
     assert "converged:" in report and "Percentiles" in report
+    # Active bounds: the table's counts are those of the chunk's per-node active set.
+    chunk = np.load(study / "chunks" / "samples_00000000_00000004.npz")
+    A = chunk["active_bounds"]
+    assert A.shape == (4, N + 1, 18) and set(np.unique(A)) <= {-1, 0, 1}
+    on = (A != 0)
+    for g, cols in (("position", slice(0, 3)), ("attitude", slice(3, 6)), ("force", slice(12, 15))):
+        assert [int(r[f"active_{g}"]) for r in rows[:4]] == list(on[:, :, cols].any(axis=2).sum(axis=1)), g
+    assert sum(int(r["active_position"]) for r in rows) > 0  # the paper optimum touches x_upper[0]
+    section = report[report.index("## Active bounds"):]
+    n_pos = sum(int(r["active_position"]) > 0 for r in rows if r["converged"] in ("1", "True"))
+    assert f"| position | {n_pos} (" in section
     for name in ("cost_hist", "disturbance_hist", "cost_vs_momentum", "iterations_hist"):
         assert (study / "plots" / f"{name}.png").stat().st_size > 1000
 

@@ -58,7 +58,7 @@ def _variants(paper, time_weighted):
         "time-weighted": time_weighted,
         "anisotropic": paper.replace(inertia=jnp.array(inertia), mass=jnp.array(80.0)),
         "anisotropic-time-weighted": time_weighted.replace(inertia=jnp.array(inertia)),
-        "fast-tumble": fast,  # |omega0| = 0.18 rad/s: attitude, rate and position bounds bind
+        "fast-tumble": fast,  # |omega0| = 0.18 rad/s: attitude and position bounds bind
         "degenerate": _degenerate(paper),
         "heavy-time-weighted": _heavy(time_weighted),
     }
@@ -170,6 +170,33 @@ def test_kkt_conditions(solved, case):
     active = free & (np.abs(nu * half) / scale > 1e-4)
     if case == "paper":
         assert (active[:, 0] & (nu[:, 0] < 0)).any(), "the paper optimum touches x_upper[0]"
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_active_bounds_agree_with_ipopt(solved, case):
+    """``Solution.active_bounds`` against IPOPT's optimum: every bound with a clear IPOPT
+    multiplier is held by ours on the same side, every bound ours holds is one IPOPT's optimum
+    sits on, and the boundary values are never counted; ``active_bound_counts`` per group."""
+    sc, sol, ref = solved[case]
+    A = np.asarray(sol.active_bounds)
+    lo = np.concatenate([np.asarray(sc.x_lower), np.asarray(sc.u_lower)])[None]
+    hi = np.concatenate([np.asarray(sc.x_upper), np.asarray(sc.u_upper)])[None]
+    half = 0.5 * (hi - lo)
+    nu = -ref.lam_x[:(N + 1) * 18].reshape(N + 1, 18)  # z_l - z_u, as bound_multipliers
+    z = np.concatenate([ref.states, ref.controls], axis=1)
+    assert A.shape == (N + 1, 18) and A.dtype == np.int8
+    assert not A[0, :12].any() and not A[-1, 6:12].any()  # fixed boundary values
+    strong = np.abs(nu * half) > 1e-4 * np.max(np.abs(nu * half))
+    strong[0, :12] = strong[-1, 6:12] = False
+    np.testing.assert_array_equal(A[strong], -np.sign(nu[strong]).astype(np.int8))
+    dist = np.where(A < 0, z - lo, np.where(A > 0, hi - z, 0.0))
+    assert np.max(dist / half) <= 1e-5
+    counts = sol.active_bound_counts()
+    on = A != 0
+    assert counts["position"] == on[:, 0:3].any(axis=1).sum()
+    assert counts["torque"] == on[:, 15:18].any(axis=1).sum()
+    if case == "fast-tumble":  # attitude and position bind (the rates come within 4 % of theirs)
+        assert counts["attitude"] > 0 and counts["position"] > 0 and counts["rate"] == 0
 
 
 def test_auto_hessian_switches_where_gauss_newton_stalls(solved):
