@@ -14,7 +14,8 @@ with ``l == u`` and are simply held fixed).
   tolerance, superlinearly (``beta <- min(0.2 beta, beta^1.5)``), to ``beta_min``.
 - Inner step: Levenberg-Marquardt on the barrier problem, ``(H + Sigma + mu I) d = -g_beta``,
   with a fraction-to-the-boundary step length and an Armijo backtracking on the barrier merit
-  (all trial lengths in one vectorised evaluation); ``mu`` falls after full steps and grows
+  (the first trial length alone, the shorter ones in one vectorised evaluation where it
+  fails); ``mu`` falls after full steps and grows
   after failed ones. ``H`` is the Gauss-Newton matrix ``J_r^T J_r + rho J_c^T J_c`` or, with
   ``hessian="exact"``, the exact Hessian of Phi: plus the constraint curvature
   ``(lam + rho c)^T d2c`` and ``r^T d2r`` that Gauss-Newton drops (a failed factorisation of an
@@ -350,7 +351,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     tau = jnp.clip(1.0 - beta, 0.99, 0.995)
     alpha = jnp.minimum(_max_step(s.Z.z, dZ, lZ, uZ, tau), _max_step(s.T.z, dT, lT, uT, tau))
 
-    # Backtracking (Armijo) on the barrier merit; all trial lengths are evaluated at once.
+    # Backtracking (Armijo) on the barrier merit.
     merit = _merit(nlp, d.r, d.c, s.Z.z, s.T.z, lam, rho, beta)
     slope = jnp.vdot(bgZ, dZ) + bgT * dT  # directional derivative, < 0 for a descent step
     alphas = alpha * 0.5 ** jnp.arange(opts.line_search_steps, dtype=D.dtype)
@@ -360,10 +361,18 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         r_t, c_t = scaled_residuals(nlp, Zt, zTt)
         return _merit(nlp, r_t, c_t, Zt, zTt, lam, rho, beta)
 
-    merits = jax.vmap(trial)(alphas)
-    # Below the merit's rounding level the Armijo test is noise: accept the full step there.
-    negligible = -slope * alphas <= 1e-14 * (1.0 + jnp.abs(merit))
-    armijo = jnp.isfinite(merits) & ((merits <= merit + 1e-4 * alphas * slope) | negligible)
+    def passes(merits, a):
+        # Below the merit's rounding level the Armijo test is noise: accept the full step there.
+        negligible = -slope * a <= 1e-14 * (1.0 + jnp.abs(merit))
+        return jnp.isfinite(merits) & ((merits <= merit + 1e-4 * a * slope) | negligible)
+
+    # The first trial length first; the shorter ones only where it fails (most steps pass at
+    # once). Under vmap the cond is a select and every lane evaluates them all, as before:
+    # the accepted length is the first that passes either way.
+    first = passes(trial(alphas[0]), alphas[0])
+    rest = lax.cond(first, lambda: jnp.zeros(alphas.shape[0] - 1, bool),
+                    lambda: passes(jax.vmap(trial)(alphas[1:]), alphas[1:]))
+    armijo = jnp.concatenate([first[None], rest])
     accept = ok & (slope < 0) & jnp.any(armijo)
     j = jnp.argmax(armijo)
     alpha = alphas[j]
