@@ -88,10 +88,11 @@ def main(argv=None):
         open(cubin, "wb").write(kernel.asm["cubin"])
         tool = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "cuobjdump")
         usage = subprocess.run([tool, "-res-usage", cubin], capture_output=True, text=True).stdout
+        barriers = kernel.asm["ptx"].count("bar.sync")
     res = re.search(r"REG:\d+ STACK:\d+ SHARED:\d+ LOCAL:\d+", usage)
     print(f"triton {triton.__version__}, sm_{args.arch}, blocks {args.blocks} of {args.block_size}, "
           f"{args.rhs} right-hand side(s), {warps} warps{', no refinement' if args.no_refine else ''}: IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
-          f"{res.group(0) if res else usage.strip()}")
+          f"{res.group(0) if res else usage.strip()}, {barriers} bar.sync in the PTX")
 
 
 if __name__ == "__main__":

@@ -148,8 +148,9 @@ def main(argv=None):
     checks += [(name, f) for name, (f, _) in parts.items() if name in variants]
     for name, f in checks:
         if any(name in k for k in parts):
-            err = jnp.max(jnp.abs(f(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
-            print(f"{name} against banded.solve: max |dx| / max |x| = {float(err):.1e}")
+            dx = jnp.max(jnp.abs(f(*bat(D, O, r)) - ref), axis=(1, 2)) / jnp.max(jnp.abs(ref))
+            print(f"{name} against banded.solve: max |dx| / max |x| = {float(jnp.max(dx)):.1e}"
+                  f" ({int(jnp.sum(dx > 1e-6))} of {dx.shape[0]} problems above 1e-6)")
     if args.device == "cpu":
         err = jnp.max(jnp.abs(lapack_solve(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
         print(f"LAPACK banded against banded.solve: max |dx| / max |x| = {float(err):.1e}")

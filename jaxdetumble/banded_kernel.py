@@ -55,10 +55,15 @@ def _matmul(A, B):
     return jnp.dot(A, B, precision=lax.Precision.HIGHEST)
 
 
-def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine):
+def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine, barrier):
     """One problem: D, O (1, n, P, P) (``O_{n-1} = 0``), R and X (1, n, P, m), P = TILE; out
     also Y (1, n, P, m) (the forward recursion's y), W (1, n, P, P) (``W_k = L_k^-1``) and
-    M (1, n + 1, P, P) (``M_k = L[k, k-1]``, ``M_0 = 0``)."""
+    M (1, n + 1, P, P) (``M_k = L[k, k-1]``, ``M_0 = 0``).
+
+    ``barrier()`` separates the passes: each reads global memory that the one before wrote,
+    and a thread may read an entry another thread of the program wrote (Triton lays out a
+    stored and a loaded tile differently), which the GPU makes visible only after a barrier
+    (without them the H200 gave wrong solutions at 4 and 8 warps; benchmarks/RESULTS.md)."""
     P, m, dtype = D_ref.shape[-1], R_ref.shape[-1], D_ref.dtype
     i1 = lax.broadcasted_iota(jnp.int32, (P,), 0)
     rows = lax.broadcasted_iota(jnp.int32, (P, P), 0)
@@ -87,6 +92,7 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine):
 
     M_ref[0, 0] = jnp.zeros((P, P), dtype)  # read by the refinement
     lax.fori_loop(0, n, forward, (jnp.zeros((P, P), dtype), jnp.zeros((P, m), dtype)))
+    barrier()  # W, M, Y written; the backward pass reads them
 
     def backward(add):
         def body(kk, x_next):  # x_k = W_k^T (y_k - M_{k+1}^T x_{k+1}), into X (or added to it)
@@ -100,6 +106,7 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine):
     backward(False)
     if not refine:
         return
+    barrier()  # X written; the refinement reads its neighbours
 
     # One step of iterative refinement, with the factors in hand: the inverse factors cost
     # about 50 times the scan's backward error; the residual's solve removes it.
@@ -112,6 +119,7 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine):
         return y
 
     lax.fori_loop(0, n, refine, jnp.zeros((P, m), dtype))
+    barrier()  # the residual's Y written; the second backward pass reads it
     backward(True)
 
 
@@ -153,13 +161,14 @@ def _pallas_solve(D, O, R, interpret, num_warps=NUM_WARPS, refine=True):
     R = pad(R, n, TILE, mp)
     spec = lambda *shape: pl.BlockSpec((1,) + shape, lambda g: (g,) + (0,) * len(shape))
     out = lambda *shape: jax.ShapeDtypeStruct((B,) + shape, D.dtype)
-    kwargs = {}
+    kwargs, barrier = {}, lambda: None  # the interpreter runs a program sequentially
     if not interpret:
         from jax.experimental.pallas import triton as plt
 
         kwargs["compiler_params"] = plt.CompilerParams(num_warps=num_warps, num_stages=1)
+        barrier = plt.debug_barrier  # __syncthreads: the program's threads see each other's stores
     X, _, _, _ = pl.pallas_call(
-        functools.partial(_kernel, n=n, b=b, refine=refine),
+        functools.partial(_kernel, n=n, b=b, refine=refine, barrier=barrier),
         out_shape=(out(n, TILE, mp), out(n, TILE, mp), out(n, TILE, TILE), out(n + 1, TILE, TILE)),
         grid=(B,),
         in_specs=[spec(n, TILE, TILE), spec(n, TILE, TILE), spec(n, TILE, mp)],
