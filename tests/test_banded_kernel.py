@@ -59,6 +59,18 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     assert exported.out_avals[0].shape == (B, n, b, 1)
 
 
+@pytest.mark.parametrize("refine, barriers", [(True, 3), (False, 1)])
+def test_a_barrier_between_the_kernels_passes(refine, barriers):
+    """Each pass reads global memory the pass before wrote, possibly from another thread of the
+    program; without a barrier between them the H200 returned stale entries (benchmarks/
+    RESULTS.md, session 12). In the Triton IR (lowered here without a GPU): one barrier after
+    the forward pass, and with the refinement two more (after the backward pass and after the
+    residual's forward pass)."""
+    from benchmarks.kernel_compile import triton_ir
+
+    assert triton_ir(3, 3, 1, B=2, refine=refine).count("gpu.barrier") == barriers
+
+
 def test_fused_under_vmap_without_a_gpu_is_the_scan():
     """Without a GPU, "fused" is the scan solve (same numbers under vmap, one problem alone
     too); the vmap rule broadcasts unbatched operands."""
