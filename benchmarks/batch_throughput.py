@@ -64,6 +64,8 @@ def _parse(argv):
     ap.add_argument("--method", default="trapezoidal")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
                     help="SolverOptions.hessian (default: SolverOptions' default)")
+    ap.add_argument("--kernel-warps", type=int, default=None, choices=(1, 2, 4, 8),
+                    help="SolverOptions.kernel_warps: the fused kernel's warps a program (default 4)")
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
@@ -122,8 +124,8 @@ def measure_ceilings(jax, jnp, device):
 
 
 def _options(jaxdetumble, args):
-    chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver))
-              if v is not None}
+    chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver),
+                                ("kernel_warps", args.kernel_warps)) if v is not None}
     return jaxdetumble.SolverOptions(**chosen)
 
 

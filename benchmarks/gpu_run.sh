@@ -20,6 +20,9 @@
 #                                     buffers (CUDA graphs) for while loops
 #   bash benchmarks/gpu_run.sh fusedq step_profile at B = 1 and 4000, then the fused queue at
 #                                     B = 10,000 (about 4 minutes)
+#   bash benchmarks/gpu_run.sh warps  the fused queue at B = 10,000 with 4 and 2 warps a
+#                                     program (SolverOptions.kernel_warps), then B = 100,000 in
+#                                     one memory-sized chunk with 2 (about 5 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -51,6 +54,12 @@ fused_step() {  # fused_step LIMIT SIZES...: step_profile of the step and the so
 }
 if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short device budgets)
   fused_step 100 1 4000 && bt 150 queue_fused queue --linear-solver fused --no-ceilings
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = warps ]; then  # the kernel's warps in the queue (about 5 minutes)
+  bt 100 queue_w4 queue --linear-solver fused --no-ceilings
+  bt 100 queue_w2 queue --linear-solver fused --kernel-warps 2 --no-ceilings
+  bt 120 queue100k_w2 queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused --kernel-warps 2 --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = fused ]; then

@@ -193,14 +193,15 @@ def _lanes_vmap(axis_size, in_batched, D, O, R):
     return jnp.moveaxis(X, -1, 0), True
 
 
-def solve_many(D, O, R, method="scan"):
+def solve_many(D, O, R, method="scan", num_warps=None):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
     cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
     vector-lane axis (``"lanes"``: :func:`lane_solve`), or the same as one fused GPU kernel
     (``"fused"``: :mod:`jaxdetumble.banded_kernel`; the scan where there is no NVIDIA GPU);
     ``"auto"``: ``"fused"`` where a GPU is JAX's default backend, else ``"scan"`` (H100,
     2026-12-15: the fused kernel's step for one problem 1.28 against 7.41 ms, the B = 10,000
-    queue 2061 against 1282 solved/s; benchmarks/RESULTS.md)."""
+    queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``num_warps``: the fused
+    kernel's warps a program (None: ``banded_kernel.NUM_WARPS``)."""
     if method not in METHODS:
         raise ValueError(f"method={method!r} must be one of {METHODS}")
     if method == "auto":
@@ -210,18 +211,18 @@ def solve_many(D, O, R, method="scan"):
     if method == "lanes":
         return _lanes(D, O, R)
     if method == "fused":
-        from jaxdetumble.banded_kernel import fused_solve
+        from jaxdetumble.banded_kernel import fused_solver
 
-        return fused_solve(D, O, R)
+        return fused_solver(num_warps)(D, O, R)
     return cho_solve(cholesky(D, O), R)
 
 
-def bordered_solve(D, O, e, c, r, r_g, method="scan"):
+def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None):
     """Solve [[H, e], [e^T, c]] [x; x_g] = [r; r_g] by a Schur complement on the scalar x_g.
 
     ``e``: (n, b) border, ``c``: corner scalar. Returns (x (n, b), x_g scalar, ok flag).
     """
-    both = solve_many(D, O, jnp.stack([r, e], axis=-1), method)
+    both = solve_many(D, O, jnp.stack([r, e], axis=-1), method, num_warps)
     y, z = both[..., 0], both[..., 1]
     schur = c - jnp.vdot(e, z)
     x_g = (r_g - jnp.vdot(e, y)) / schur
@@ -230,9 +231,9 @@ def bordered_solve(D, O, e, c, r, r_g, method="scan"):
     return x, x_g, ok
 
 
-def solve(D, O, r, method="scan"):
+def solve(D, O, r, method="scan", num_warps=None):
     """Solve H x = r; returns (x, ok) with ok False where the factorisation failed."""
-    x = solve_many(D, O, r[..., None], method)[..., 0]
+    x = solve_many(D, O, r[..., None], method, num_warps)[..., 0]
     return x, jnp.all(jnp.isfinite(x))
 
 

@@ -178,14 +178,29 @@ def _pallas_solve(D, O, R, interpret, num_warps=NUM_WARPS, refine=True):
     return X[:, :, :b, :m]
 
 
-@jax.custom_batching.custom_vmap
-def fused_solve(D, O, R):
-    """``"fused"``: H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by the fused kernel;
-    under ``vmap`` one program a problem (one problem alone is a batch of one)."""
-    return kernel_solve(D[None], O[None], R[None])[0]
+WARPS = (1, 2, 4, 8)
 
 
-@fused_solve.def_vmap
-def _fused_vmap(axis_size, in_batched, D, O, R):
-    full = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
-    return kernel_solve(*(full(a, bt) for a, bt in zip((D, O, R), in_batched))), True
+@functools.cache
+def fused_solver(num_warps=None):
+    """``"fused"``: ``solve(D, O, R)``, H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by
+    the fused kernel with ``num_warps`` warps a program (None: :data:`NUM_WARPS`); under
+    ``vmap`` one program a problem (one problem alone is a batch of one). (H200, B = 4000: the
+    solve 4.54 us a problem with 2 warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
+    warps = NUM_WARPS if num_warps is None else num_warps
+    if warps not in WARPS:
+        raise ValueError(f"num_warps={num_warps!r} must be one of {WARPS}")
+
+    @jax.custom_batching.custom_vmap
+    def solve(D, O, R):
+        return kernel_solve(D[None], O[None], R[None], num_warps=warps)[0]
+
+    @solve.def_vmap
+    def _vmap(axis_size, in_batched, D, O, R):
+        full = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
+        return kernel_solve(*(full(a, bt) for a, bt in zip((D, O, R), in_batched)), num_warps=warps), True
+
+    return solve
+
+
+fused_solve = fused_solver()

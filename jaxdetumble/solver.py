@@ -75,6 +75,10 @@ class SolverOptions:
     # else "scan" (H100: a step for one problem 1.28 against 7.41 ms, the B = 10,000 queue 2061
     # against 1282 solved/s).
     linear_solver: str = "auto"
+    # The fused kernel's warps a program (1, 2, 4 or 8; the kernel only): on the H200 its solve
+    # at B = 4000 takes 4.54 us a problem with 2 warps against 5.42 with 4, at B = 1 1.13 against
+    # 1.08 ms (benchmarks/RESULTS.md, session 12; the queue with 2 is unmeasured).
+    kernel_warps: int = 4
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
     exact_after: int = 5
@@ -103,6 +107,8 @@ class SolverOptions:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
         if self.linear_solver not in banded.METHODS:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
+        if self.kernel_warps not in (1, 2, 4, 8):
+            raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of (1, 2, 4, 8)")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
@@ -342,9 +348,9 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
         bgT = gT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
         dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
-                                           opts.linear_solver)
+                                           opts.linear_solver, opts.kernel_warps)
     else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver)
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel_warps)
         dT, bgT = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z)
     dZ = jnp.where(ok, dZ, 0.0)
     dT = jnp.where(ok, dT, 0.0)

@@ -2,13 +2,16 @@
 kernel itself in the interpreter against dense solves, its lowering to one Triton kernel for
 CUDA, and its vmap rule."""
 
+from unittest import mock
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import jaxdetumble as jd
-from jaxdetumble import banded, banded_kernel
+from jaxdetumble import banded, banded_kernel, solver
+from jaxdetumble import nlp as _nlp
 from tests.test_banded import _random_banded
 
 
@@ -69,6 +72,25 @@ def test_a_barrier_between_the_kernels_passes(refine, barriers):
     from benchmarks.kernel_compile import triton_ir
 
     assert triton_ir(3, 3, 1, B=2, refine=refine).count("gpu.barrier") == barriers
+
+
+def test_kernel_warps_reach_the_kernel():
+    """``SolverOptions.kernel_warps`` is the lowered kernel's warps a program (a solver step
+    lowered for CUDA without a GPU), and bad values are refused by name."""
+    sc = jd.load_scenario("paper")
+    p = _nlp.build_nlp(sc, "trapezoidal", 4)
+    target = "__gpu$xla.gpu.triton"
+    for warps in (2, 8):
+        opts = solver.SolverOptions(linear_solver="fused", kernel_warps=warps)
+        s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
+        with mock.patch.object(jax, "default_backend", lambda: "gpu"):  # trace the kernel
+            text = jax.export.export(
+                jax.jit(lambda s: solver.step(p, opts, s)), platforms=["cuda"],
+                disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(target)])(s).mlir_module()
+        assert text.count(f"@{target}") == 1 and f"num_warps = {warps}" in text
+    for bad in (3, 0, 16):
+        with pytest.raises(ValueError, match="kernel_warps"):
+            solver.SolverOptions(kernel_warps=bad)
 
 
 def test_fused_under_vmap_without_a_gpu_is_the_scan():
