@@ -181,7 +181,6 @@ def _pallas_solve(D, O, R, interpret, num_warps=NUM_WARPS, refine=True):
 WARPS = (1, 2, 4, 8)
 
 
-@functools.cache
 def fused_solver(num_warps=None):
     """``"fused"``: ``solve(D, O, R)``, H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by
     the fused kernel with ``num_warps`` warps a program (None: :data:`NUM_WARPS`); under
@@ -190,6 +189,12 @@ def fused_solver(num_warps=None):
     warps = NUM_WARPS if num_warps is None else num_warps
     if warps not in WARPS:
         raise ValueError(f"num_warps={num_warps!r} must be one of {WARPS}")
+    return _fused_solver(warps)
+
+
+@functools.cache
+def _fused_solver(warps):
+    """One solve function per warp count (so that jit caches see the same function)."""
 
     @jax.custom_batching.custom_vmap
     def solve(D, O, R):

@@ -270,8 +270,7 @@ def _advance(problem, state, opts, steps):
 def _finish(problem, scenario, state, opts) -> Solution:
     """Iterate a started problem until its status leaves RUNNING (the host's share of a queue's
     tail: the same steps as in :func:`jaxdetumble.solve`'s while_loop)."""
-    final = lax.while_loop(lambda s: s.status == _RUNNING, lambda s: _solver.step(problem, opts, s), state)
-    return solution_from_state(problem, scenario, final)
+    return solution_from_state(problem, scenario, _solver.iterate(problem, opts, state))
 
 
 def _select_rows(mask, new, old):

@@ -46,7 +46,7 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
-from jaxdetumble import banded
+from jaxdetumble import banded, banded_kernel
 from jaxdetumble.local_model import scatter_mat
 from jaxdetumble.nlp import NLP, interval_fn, local_model, scaled_residuals, stack_intervals
 from jaxdetumble.status import Status
@@ -107,8 +107,8 @@ class SolverOptions:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
         if self.linear_solver not in banded.METHODS:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
-        if self.kernel_warps not in (1, 2, 4, 8):
-            raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of (1, 2, 4, 8)")
+        if self.kernel_warps not in banded_kernel.WARPS:
+            raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
@@ -428,7 +428,11 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     )
 
 
-def run(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
-    """Iterate :func:`step` until the status leaves RUNNING."""
-    state = init(nlp, Z0, zT0, opts)
+def iterate(nlp: NLP, opts: SolverOptions, state: SolverState) -> SolverState:
+    """Iterate :func:`step` from ``state`` until the status leaves RUNNING."""
     return lax.while_loop(lambda s: s.status == int(Status.RUNNING), lambda s: step(nlp, opts, s), state)
+
+
+def run(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
+    """Iterate :func:`step` from the initial guess until the status leaves RUNNING."""
+    return iterate(nlp, opts, init(nlp, Z0, zT0, opts))
