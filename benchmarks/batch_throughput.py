@@ -66,6 +66,8 @@ def _parse(argv):
                     help="SolverOptions.hessian (default: SolverOptions' default)")
     ap.add_argument("--kernel-warps", type=int, default=None, choices=(1, 2, 4, 8),
                     help="SolverOptions.kernel_warps: the fused kernel's warps a program (default 4)")
+    ap.add_argument("--no-kernel-refine", action="store_true",
+                    help="SolverOptions.kernel_refine=False: the fused kernel without refinement")
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
@@ -125,7 +127,8 @@ def measure_ceilings(jax, jnp, device):
 
 def _options(jaxdetumble, args):
     chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver),
-                                ("kernel_warps", args.kernel_warps)) if v is not None}
+                                ("kernel_warps", args.kernel_warps),
+                                ("kernel_refine", False if args.no_kernel_refine else None)) if v is not None}
     return jaxdetumble.SolverOptions(**chosen)
 
 

@@ -23,6 +23,13 @@
 #   bash benchmarks/gpu_run.sh warps  the fused queue at B = 10,000 with 4 and 2 warps a
 #                                     program (SolverOptions.kernel_warps), then B = 100,000 in
 #                                     one memory-sized chunk with 2 (about 5 minutes)
+#   bash benchmarks/gpu_run.sh knobs  where the step's time goes (step_profile of the model, the
+#                                     normal matrix, the step and the kernel at B = 1, 4000),
+#                                     then the fused queue at B = 10,000 with 4 and 2 warps, each
+#                                     with and without the kernel's refinement
+#                                     (SolverOptions.kernel_warps, kernel_refine), then
+#                                     B = 100,000 in one memory-sized chunk with the fastest
+#                                     (about 6 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -60,6 +67,23 @@ if [ "$PART" = warps ]; then  # the kernel's warps in the queue (about 5 minutes
   bt 100 queue_w4 queue --linear-solver fused --no-ceilings
   bt 100 queue_w2 queue --linear-solver fused --kernel-warps 2 --no-ceilings
   bt 120 queue100k_w2 queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused --kernel-warps 2 --no-ceilings
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = knobs ]; then
+  echo "== profile $(date -u +%T)" >> "$LOG"
+  timeout 110 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
+    --parts "Gauss-Newton model" "normal matrix" "solver step" "fused kernel" --exclude lanes cyclic \
+    > "$OUT/step.md" 2>> "$LOG"
+  best=""; bestr=0
+  for w in 4 2; do
+    for rf in "" --no-kernel-refine; do
+      name=queue_w$w${rf:+_norefine}
+      bt 70 $name queue --linear-solver fused --kernel-warps $w $rf --no-ceilings; r=$(rate)
+      python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; best="--kernel-warps $w $rf"; }
+    done
+  done
+  echo "== best: $best ($bestr/s)" >> "$LOG"
+  bt 110 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $best --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = fused ]; then

@@ -193,7 +193,7 @@ def _lanes_vmap(axis_size, in_batched, D, O, R):
     return jnp.moveaxis(X, -1, 0), True
 
 
-def solve_many(D, O, R, method="scan", num_warps=None):
+def solve_many(D, O, R, method="scan", num_warps=None, refine=True):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
     cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
     vector-lane axis (``"lanes"``: :func:`lane_solve`), or the same as one fused GPU kernel
@@ -201,7 +201,8 @@ def solve_many(D, O, R, method="scan", num_warps=None):
     ``"auto"``: ``"fused"`` where a GPU is JAX's default backend, else ``"scan"`` (H100,
     2026-12-15: the fused kernel's step for one problem 1.28 against 7.41 ms, the B = 10,000
     queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``num_warps``: the fused
-    kernel's warps a program (None: ``banded_kernel.NUM_WARPS``)."""
+    kernel's warps a program (None: ``banded_kernel.NUM_WARPS``); ``refine``: its step of
+    iterative refinement (the kernel only)."""
     if method not in METHODS:
         raise ValueError(f"method={method!r} must be one of {METHODS}")
     if method == "auto":
@@ -213,16 +214,16 @@ def solve_many(D, O, R, method="scan", num_warps=None):
     if method == "fused":
         from jaxdetumble.banded_kernel import fused_solver
 
-        return fused_solver(num_warps)(D, O, R)
+        return fused_solver(num_warps, refine)(D, O, R)
     return cho_solve(cholesky(D, O), R)
 
 
-def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None):
+def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None, refine=True):
     """Solve [[H, e], [e^T, c]] [x; x_g] = [r; r_g] by a Schur complement on the scalar x_g.
 
     ``e``: (n, b) border, ``c``: corner scalar. Returns (x (n, b), x_g scalar, ok flag).
     """
-    both = solve_many(D, O, jnp.stack([r, e], axis=-1), method, num_warps)
+    both = solve_many(D, O, jnp.stack([r, e], axis=-1), method, num_warps, refine)
     y, z = both[..., 0], both[..., 1]
     schur = c - jnp.vdot(e, z)
     x_g = (r_g - jnp.vdot(e, y)) / schur
@@ -231,9 +232,9 @@ def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None):
     return x, x_g, ok
 
 
-def solve(D, O, r, method="scan", num_warps=None):
+def solve(D, O, r, method="scan", num_warps=None, refine=True):
     """Solve H x = r; returns (x, ok) with ok False where the factorisation failed."""
-    x = solve_many(D, O, r[..., None], method, num_warps)[..., 0]
+    x = solve_many(D, O, r[..., None], method, num_warps, refine)[..., 0]
     return x, jnp.all(jnp.isfinite(x))
 
 

@@ -181,29 +181,31 @@ def _pallas_solve(D, O, R, interpret, num_warps=NUM_WARPS, refine=True):
 WARPS = (1, 2, 4, 8)
 
 
-def fused_solver(num_warps=None):
+def fused_solver(num_warps=None, refine=True):
     """``"fused"``: ``solve(D, O, R)``, H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by
-    the fused kernel with ``num_warps`` warps a program (None: :data:`NUM_WARPS`); under
+    the fused kernel with ``num_warps`` warps a program (None: :data:`NUM_WARPS`) and, with
+    ``refine``, its step of iterative refinement; under
     ``vmap`` one program a problem (one problem alone is a batch of one). (H200, B = 4000: the
     solve 4.54 us a problem with 2 warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
     warps = NUM_WARPS if num_warps is None else num_warps
     if warps not in WARPS:
         raise ValueError(f"num_warps={num_warps!r} must be one of {WARPS}")
-    return _fused_solver(warps)
+    return _fused_solver(warps, bool(refine))
 
 
 @functools.cache
-def _fused_solver(warps):
-    """One solve function per warp count (so that jit caches see the same function)."""
+def _fused_solver(warps, refine):
+    """One solve function per variant (so that jit caches see the same function)."""
+    kw = dict(num_warps=warps, refine=refine)
 
     @jax.custom_batching.custom_vmap
     def solve(D, O, R):
-        return kernel_solve(D[None], O[None], R[None], num_warps=warps)[0]
+        return kernel_solve(D[None], O[None], R[None], **kw)[0]
 
     @solve.def_vmap
     def _vmap(axis_size, in_batched, D, O, R):
         full = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
-        return kernel_solve(*(full(a, bt) for a, bt in zip((D, O, R), in_batched)), num_warps=warps), True
+        return kernel_solve(*(full(a, bt) for a, bt in zip((D, O, R), in_batched)), **kw), True
 
     return solve
 

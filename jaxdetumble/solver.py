@@ -79,6 +79,10 @@ class SolverOptions:
     # at B = 4000 takes 4.54 us a problem with 2 warps against 5.42 with 4, at B = 1 1.13 against
     # 1.08 ms (benchmarks/RESULTS.md, session 12; the queue with 2 is unmeasured).
     kernel_warps: int = 4
+    # The fused kernel's step of iterative refinement (the kernel only): its inverse factors
+    # leave a backward error of ~2e-14 on the solver's badly conditioned normal matrix, the
+    # refinement brings it to the scan's 4e-16 for a quarter of the solve's time (H200).
+    kernel_refine: bool = True
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
     exact_after: int = 5
@@ -109,6 +113,8 @@ class SolverOptions:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
+        if not isinstance(self.kernel_refine, bool):
+            raise ValueError(f"kernel_refine={self.kernel_refine!r} must be True or False")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
@@ -348,9 +354,9 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
         bgT = gT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
         dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
-                                           opts.linear_solver, opts.kernel_warps)
+                                           opts.linear_solver, opts.kernel_warps, opts.kernel_refine)
     else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel_warps)
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel_warps, opts.kernel_refine)
         dT, bgT = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z)
     dZ = jnp.where(ok, dZ, 0.0)
     dT = jnp.where(ok, dT, 0.0)

@@ -93,6 +93,30 @@ def test_kernel_warps_reach_the_kernel():
             solver.SolverOptions(kernel_warps=bad)
 
 
+def test_kernel_refine_reaches_the_kernel(monkeypatch):
+    """``SolverOptions.kernel_refine`` is the kernel's ``refine`` (the kernel in the interpreter,
+    recorded); with or without the refinement a solver step is the same up to rounding of the
+    badly conditioned solve; bad values are refused by name."""
+    sc = jd.load_scenario("paper")
+    p = _nlp.build_nlp(sc, "trapezoidal", 4)
+    seen, kernel = [], banded_kernel.kernel_solve
+
+    def recorded(*a, **kw):
+        seen.append(kw.get("refine"))
+        return kernel(*a, **{**kw, "interpret": True})
+
+    monkeypatch.setattr(banded_kernel, "kernel_solve", recorded)
+    steps = []
+    for refine in (True, False):
+        opts = solver.SolverOptions(linear_solver="fused", kernel_refine=refine, max_iterations=7)
+        s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
+        steps.append(np.asarray(solver.step(p, opts, s).Z.z))
+        assert seen[-1] is refine
+    np.testing.assert_allclose(steps[1], steps[0], rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="kernel_refine"):
+        solver.SolverOptions(kernel_refine="no")
+
+
 def test_fused_under_vmap_without_a_gpu_is_the_scan():
     """Without a GPU, "fused" is the scan solve (same numbers under vmap, one problem alone
     too); the vmap rule broadcasts unbatched operands."""
