@@ -68,6 +68,8 @@ def _parse(argv):
                     help="SolverOptions.kernel_warps: the fused kernel's warps a program (default 4)")
     ap.add_argument("--no-kernel-refine", action="store_true",
                     help="SolverOptions.kernel_refine=False: the fused kernel without refinement")
+    ap.add_argument("--kernel-stored-blocks", action="store_true",
+                    help="SolverOptions.kernel_least_squares=False: the blocks formed by XLA and stored")
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
@@ -128,7 +130,9 @@ def measure_ceilings(jax, jnp, device):
 def _options(jaxdetumble, args):
     chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver),
                                 ("kernel_warps", args.kernel_warps),
-                                ("kernel_refine", False if args.no_kernel_refine else None)) if v is not None}
+                                ("kernel_refine", False if args.no_kernel_refine else None),
+                                ("kernel_least_squares", False if args.kernel_stored_blocks else None))
+              if v is not None}
     return jaxdetumble.SolverOptions(**chosen)
 
 

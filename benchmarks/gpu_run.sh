@@ -30,6 +30,13 @@
 #                                     (SolverOptions.kernel_warps, kernel_refine), then
 #                                     B = 100,000 in one memory-sized chunk with the fastest
 #                                     (about 6 minutes)
+#   bash benchmarks/gpu_run.sh rows   the fused kernel that forms the Gauss-Newton blocks from J's
+#                                     rows (SolverOptions.kernel_least_squares, the default):
+#                                     step_profile of the model, the normal matrix, the steps and
+#                                     the kernels at B = 1, 4000; the queue at B = 10,000 with it,
+#                                     with stored blocks, without refinement, and with the scan;
+#                                     B = 100,000 (one memory-sized chunk) with the fastest fused
+#                                     variant (about 7 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -67,6 +74,21 @@ if [ "$PART" = warps ]; then  # the kernel's warps in the queue (about 5 minutes
   bt 100 queue_w4 queue --linear-solver fused --no-ceilings
   bt 100 queue_w2 queue --linear-solver fused --kernel-warps 2 --no-ceilings
   bt 120 queue100k_w2 queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused --kernel-warps 2 --no-ceilings
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = rows ]; then
+  echo "== profile $(date -u +%T)" >> "$LOG"
+  timeout 150 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
+    --parts "Gauss-Newton model" "normal matrix" "solver step" "fused kernel" --exclude lanes cyclic \
+    > "$OUT/step.md" 2>> "$LOG"
+  best=""; bestr=0
+  for v in "rows:" "stored:--kernel-stored-blocks" "rows_norefine:--no-kernel-refine"; do
+    bt 75 queue_${v%%:*} queue --linear-solver fused ${v#*:} --no-ceilings; r=$(rate)
+    python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; best="${v#*:}"; }
+  done
+  bt 75 queue_scan queue --linear-solver scan --no-ceilings
+  echo "== best fused: '$best' ($bestr/s)" >> "$LOG"
+  bt 120 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $best --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = knobs ]; then

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import io
 import os
 import re
@@ -26,8 +27,10 @@ import jax
 import jax.numpy as jnp
 
 
-def triton_ir(n, b, m, B=64, refine=True):
-    """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped)."""
+def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
+    """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped);
+    ``least_squares``: the kernel that forms the blocks from J's rows (6 node rows, 12
+    interval rows, as the solver's trapezoidal model)."""
     from jax.experimental import pallas as pl
 
     from jaxdetumble import banded_kernel
@@ -37,13 +40,19 @@ def triton_ir(n, b, m, B=64, refine=True):
     def debug_call(*a, **k):
         return orig(*a, **{**k, "debug": True})
 
-    args = (jnp.ones((B, n, b, b)), jnp.zeros((B, n - 1, b, b)), jnp.ones((B, n, b, m)))
+    if least_squares:
+        fn = functools.partial(banded_kernel.kernel_least_squares_solve, interpret=False, refine=refine)
+        args = (jnp.ones((B, n, 6, b)), jnp.ones((B, n - 1, 12, b)), jnp.ones((B, n - 1, 12, b)),
+                jnp.ones((B, n, b)), jnp.ones((B, n, b, m)))
+    else:
+        fn = functools.partial(banded_kernel.kernel_solve, interpret=False, refine=refine)
+        args = (jnp.ones((B, n, b, b)), jnp.zeros((B, n - 1, b, b)), jnp.ones((B, n, b, m)))
     out = io.StringIO()
     pl.pallas_call = debug_call
     try:
         with contextlib.redirect_stdout(out):
             jax.export.export(
-                jax.jit(lambda D, O, R: banded_kernel.kernel_solve(D, O, R, interpret=False, refine=refine)),
+                jax.jit(fn),
                 platforms=["cuda"],
                 disabled_checks=[jax.export.DisabledSafetyCheck.custom_call("__gpu$xla.gpu.triton")],
             )(*args)
@@ -68,6 +77,8 @@ def main(argv=None):
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--num-warps", type=int, default=None, help="default banded_kernel.NUM_WARPS")
     ap.add_argument("--no-refine", action="store_true", help="without the refinement step")
+    ap.add_argument("--least-squares", action="store_true",
+                    help="the kernel that forms the blocks from J's rows (the solver's, Gauss-Newton)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
     import triton
@@ -75,7 +86,8 @@ def main(argv=None):
 
     from jaxdetumble import banded_kernel
 
-    text = triton_ir(args.blocks, args.block_size, args.rhs, refine=not args.no_refine)
+    text = triton_ir(args.blocks, args.block_size, args.rhs, refine=not args.no_refine,
+                     least_squares=args.least_squares)
     warps = args.num_warps or banded_kernel.NUM_WARPS
     with tempfile.TemporaryDirectory() as d:
         src = os.path.join(d, "kernel.ttir")
@@ -91,7 +103,7 @@ def main(argv=None):
         barriers = kernel.asm["ptx"].count("bar.sync")
     res = re.search(r"REG:\d+ STACK:\d+ SHARED:\d+ LOCAL:\d+", usage)
     print(f"triton {triton.__version__}, sm_{args.arch}, blocks {args.blocks} of {args.block_size}, "
-          f"{args.rhs} right-hand side(s), {warps} warps{', no refinement' if args.no_refine else ''}: IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
+          f"{args.rhs} right-hand side(s), {warps} warps{', no refinement' if args.no_refine else ''}{', least squares' if args.least_squares else ''}: IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
           f"{res.group(0) if res else usage.strip()}, {barriers} bar.sync in the PTX")
 
 

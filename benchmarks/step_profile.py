@@ -97,9 +97,14 @@ def main(argv=None):
     cyclic = solver.SolverOptions(linear_solver="cyclic")
     lanes_opts = solver.SolverOptions(linear_solver="lanes")
     fused_opts = solver.SolverOptions(linear_solver="fused")
+    stored_opts = solver.SolverOptions(linear_solver="fused", kernel_least_squares=False)
     s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
     D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
     D = D + 1e-3 * jnp.eye(D.shape[-1])  # a damping that makes it positive definite
+    # the same matrix by J's rows (banded.LeastSquares: the fused kernel's Gauss-Newton form)
+    free = (p.upper > p.lower).astype(D.dtype)
+    ls = banded.LeastSquares(*_nlp.local_model(p, s.Z.z, s.T.z).factors(s.rho, free),
+                             1e-3 + (1.0 - free))
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2]))
     lanes = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "lanes")[0])
     fused = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "fused")[0])
@@ -108,6 +113,8 @@ def main(argv=None):
         "solver step, linear_solver=\"cyclic\"": (lambda s: solver.step(p, cyclic, s), (s,)),
         "solver step, linear_solver=\"lanes\"": (lambda s: solver.step(p, lanes_opts, s), (s,)),
         "solver step, linear_solver=\"fused\"": (lambda s: solver.step(p, fused_opts, s), (s,)),
+        "solver step, linear_solver=\"fused\", kernel_least_squares=False": (
+            lambda s: solver.step(p, stored_opts, s), (s,)),
         "Gauss-Newton model": (lambda z, t: _nlp.local_model(p, z, t), (s.Z.z, s.T.z)),
         "model + normal matrix": (lambda z, t: _nlp.local_model(p, z, t).normal(1e4), (s.Z.z, s.T.z)),
         "block Cholesky (scan)": (jax.vmap(banded.cholesky), None),
@@ -115,6 +122,8 @@ def main(argv=None):
         "cyclic reduction solve": (jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]), None),
         "lanes-last Cholesky + solve (banded.lane_solve)": (lanes, None),
         "fused kernel Cholesky + solve (banded_kernel)": (fused, None),
+        "fused kernel from J's rows (least squares) + solve": (
+            lambda ls, r: banded.least_squares_solve_many(ls, r[..., None], "fused")[..., 0], (ls, r)),
     }
     variants = set()  # the kernel's variants (GPU only): warps a program, no refinement
     if args.device == "cpu":
@@ -146,11 +155,18 @@ def main(argv=None):
     checks = [("lanes-last", lanes), ("fused kernel", fused),
               ("cyclic reduction", jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]))]
     checks += [(name, f) for name, (f, _) in parts.items() if name in variants]
+    def against(name, x, ref):
+        dx = jnp.max(jnp.abs(x - ref), axis=(1, 2)) / jnp.max(jnp.abs(ref))
+        print(f"{name} against banded.solve: max |dx| / max |x| = {float(jnp.max(dx)):.1e}"
+              f" ({int(jnp.sum(dx > 1e-6))} of {dx.shape[0]} problems above 1e-6)")
+
     for name, f in checks:
         if any(name in k for k in parts):
-            dx = jnp.max(jnp.abs(f(*bat(D, O, r)) - ref), axis=(1, 2)) / jnp.max(jnp.abs(ref))
-            print(f"{name} against banded.solve: max |dx| / max |x| = {float(jnp.max(dx)):.1e}"
-                  f" ({int(jnp.sum(dx > 1e-6))} of {dx.shape[0]} problems above 1e-6)")
+            against(name, f(*bat(D, O, r)), ref)
+    name = "fused kernel from J's rows (least squares) + solve"
+    if name in parts:  # against the scan of the blocks it stands for
+        ref_ls = jax.vmap(lambda ls, r: banded.solve(*ls.blocks(), r)[0])(*bat(ls, r))
+        against("fused kernel from J's rows", jax.vmap(parts[name][0])(*bat(ls, r)), ref_ls)
     if args.device == "cpu":
         err = jnp.max(jnp.abs(lapack_solve(*bat(D, O, r)) - ref)) / jnp.max(jnp.abs(ref))
         print(f"LAPACK banded against banded.solve: max |dx| / max |x| = {float(err):.1e}")

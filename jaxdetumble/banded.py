@@ -31,6 +31,7 @@ which callers test for.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -193,6 +194,53 @@ def _lanes_vmap(axis_size, in_batched, D, O, R):
     return jnp.moveaxis(X, -1, 0), True
 
 
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class LeastSquares:
+    """The block-tridiagonal ``H = J^T J + diag(d)`` of a block-bidiagonal ``J``, by its rows:
+    node rows ``G`` (n, g, b) on ``x_k`` and interval rows ``[A_k, B_k]`` (``A``, ``B``:
+    (n - 1, c, b)) on ``(x_k, x_{k+1})``, so
+
+        D_k = G_k^T G_k + A_k^T A_k + B_{k-1}^T B_{k-1} + diag(d_k),  O_k = A_k^T B_k.
+
+    A Gauss-Newton matrix in this form is solved by the fused kernel without its blocks ever
+    being stored (:func:`least_squares_solve_many`)."""
+
+    G: jax.Array
+    A: jax.Array
+    B: jax.Array
+    d: jax.Array
+
+    def blocks(self):
+        """``(D, O)``: (n, b, b) and (n - 1, b, b)."""
+        gram = lambda X, Y: jnp.einsum("kci,kcj->kij", X, Y)
+        D = gram(self.G, self.G) + jax.vmap(jnp.diag)(self.d)
+        D = D.at[:-1].add(gram(self.A, self.A)).at[1:].add(gram(self.B, self.B))
+        return D, gram(self.A, self.B)
+
+
+def least_squares_solve_many(H: LeastSquares, R, method="scan", num_warps=None, refine=True):
+    """:func:`solve_many` for a :class:`LeastSquares` matrix: with ``"fused"`` (``"auto"`` on a
+    GPU) the kernel forms the blocks in registers from J's rows
+    (:func:`jaxdetumble.banded_kernel.kernel_least_squares_solve`), else the blocks are formed
+    (:meth:`LeastSquares.blocks`) and solved by ``method``."""
+    if resolve_method(method) == "fused":
+        from jaxdetumble.banded_kernel import fused_solver
+
+        return fused_solver(num_warps, refine, least_squares=True)(H.G, H.A, H.B, H.d, R)
+    return solve_many(*H.blocks(), R, method, num_warps, refine)
+
+
+def resolve_method(method):
+    """The method ``"auto"`` stands for here (``"fused"`` where a GPU is JAX's default
+    backend, else ``"scan"``); a bad name raises ``ValueError``."""
+    if method not in METHODS:
+        raise ValueError(f"method={method!r} must be one of {METHODS}")
+    if method == "auto":
+        return "fused" if jax.default_backend() == "gpu" else "scan"
+    return method
+
+
 def solve_many(D, O, R, method="scan", num_warps=None, refine=True):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
     cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
@@ -203,10 +251,7 @@ def solve_many(D, O, R, method="scan", num_warps=None, refine=True):
     queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``num_warps``: the fused
     kernel's warps a program (None: ``banded_kernel.NUM_WARPS``); ``refine``: its step of
     iterative refinement (the kernel only)."""
-    if method not in METHODS:
-        raise ValueError(f"method={method!r} must be one of {METHODS}")
-    if method == "auto":
-        method = "fused" if jax.default_backend() == "gpu" else "scan"
+    method = resolve_method(method)
     if method == "cyclic":
         return cyclic_solve(D, O, R)
     if method == "lanes":
@@ -221,9 +266,10 @@ def solve_many(D, O, R, method="scan", num_warps=None, refine=True):
 def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None, refine=True):
     """Solve [[H, e], [e^T, c]] [x; x_g] = [r; r_g] by a Schur complement on the scalar x_g.
 
-    ``e``: (n, b) border, ``c``: corner scalar. Returns (x (n, b), x_g scalar, ok flag).
+    ``e``: (n, b) border, ``c``: corner scalar; ``D`` may be a :class:`LeastSquares` matrix
+    (``O`` None). Returns (x (n, b), x_g scalar, ok flag).
     """
-    both = solve_many(D, O, jnp.stack([r, e], axis=-1), method, num_warps, refine)
+    both = _solve_many(D, O, jnp.stack([r, e], axis=-1), method, num_warps, refine)
     y, z = both[..., 0], both[..., 1]
     schur = c - jnp.vdot(e, z)
     x_g = (r_g - jnp.vdot(e, y)) / schur
@@ -233,9 +279,16 @@ def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None, refine=Tru
 
 
 def solve(D, O, r, method="scan", num_warps=None, refine=True):
-    """Solve H x = r; returns (x, ok) with ok False where the factorisation failed."""
-    x = solve_many(D, O, r[..., None], method, num_warps, refine)[..., 0]
+    """Solve H x = r; returns (x, ok) with ok False where the factorisation failed (``D`` may
+    be a :class:`LeastSquares` matrix, ``O`` None)."""
+    x = _solve_many(D, O, r[..., None], method, num_warps, refine)[..., 0]
     return x, jnp.all(jnp.isfinite(x))
+
+
+def _solve_many(D, O, R, *options):
+    if isinstance(D, LeastSquares):
+        return least_squares_solve_many(D, R, *options)
+    return solve_many(D, O, R, *options)
 
 
 def to_dense(D, O):

@@ -55,23 +55,127 @@ def _matmul(A, B):
     return jnp.dot(A, B, precision=lax.Precision.HIGHEST)
 
 
-def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine, barrier):
-    """One problem: D, O (1, n, P, P) (``O_{n-1} = 0``), R and X (1, n, P, m), P = TILE; out
-    also Y (1, n, P, m) (the forward recursion's y), W (1, n, P, P) (``W_k = L_k^-1``) and
-    M (1, n + 1, P, P) (``M_k = L[k, k-1]``, ``M_0 = 0``).
+def _gather(ref, k, shape, row0, nrows, ncols, where=True, src_row0=0):
+    """A (shape) register tile whose rows ``row0 .. row0 + nrows`` are rows ``src_row0 ..
+    src_row0 + nrows`` of ``ref[0, k]`` (columns ``< ncols``), zero elsewhere: a gather masked
+    to the stored block, so global memory holds the blocks unpadded (Triton's tensors are
+    powers of two)."""
+    from jax.experimental.pallas import triton as plt
+
+    rows = lax.broadcasted_iota(jnp.int32, shape, 0)
+    cols = lax.broadcasted_iota(jnp.int32, shape, 1)
+    valid = (rows >= row0) & (rows < row0 + nrows) & (cols < ncols) & where
+    ri, ci = src_row0 + jnp.clip(rows - row0, 0, nrows - 1), jnp.minimum(cols, ncols - 1)
+    return plt.load(ref.at[0, k, ri, ci], mask=valid, other=0.0)
+
+
+def _scatter(ref, k, tile, interpret):
+    """Store the leading ``ref.shape[-2:]`` part of a register tile in ``ref[0, k]`` (a masked
+    scatter; the interpreter stores a static slice, its masked scatter keeps no order)."""
+    from jax.experimental.pallas import triton as plt
+
+    nrows, ncols = ref.shape[-2:]
+    if interpret:
+        ref[0, k] = tile[:nrows, :ncols]
+        return
+    rows = lax.broadcasted_iota(jnp.int32, tile.shape, 0)
+    cols = lax.broadcasted_iota(jnp.int32, tile.shape, 1)
+    ri, ci = jnp.minimum(rows, nrows - 1), jnp.minimum(cols, ncols - 1)
+    plt.store(ref.at[0, k, ri, ci], tile, mask=(rows < nrows) & (cols < ncols))
+
+
+def _columns(m):
+    """The register tile's columns for m right sides: a power of two, at least 2."""
+    return max(2, 1 << (m - 1).bit_length())
+
+
+class _StoredBlocks:
+    """The blocks as stored: D (1, n, b, b), O (1, max(n - 1, 1), b, b) (``O_k = 0`` for k
+    outside ``0 .. n - 2``); each sweep loads them."""
+
+    def __init__(self, D_ref, O_ref, *, n, b):
+        self.D, self.O, self.n, self.b = D_ref, O_ref, n, b
+
+    def start(self):
+        return ()
+
+    def _O(self, k):
+        n = self.n
+        return _gather(self.O, jnp.clip(k, 0, max(n - 2, 0)), (TILE, TILE), 0, self.b, self.b,
+                       (k >= 0) & (k < n - 1))
+
+    def blocks(self, k, carry, previous=False):
+        """``D_k, O_k`` (and ``O_{k-1}``) as register tiles, and the sweep's next carry."""
+        D = _gather(self.D, k, (TILE, TILE), 0, self.b, self.b)
+        return (D, self._O(k)) + ((self._O(k - 1),) if previous else ()), carry
+
+
+class _LeastSquaresBlocks:
+    """The blocks of ``H = J^T J + diag(d)`` (:class:`jaxdetumble.banded.LeastSquares`) formed
+    in registers from J's rows: F (1, n + 1, g + 2c, b) with ``F_k = [G_k; A_k; B_{k-1}]`` (zero
+    rows where the interval does not exist; ``F_n = 0``) and d (1, n, b):
+
+        D_k = F_k^T F_k + diag(d_k),   O_k = A_k^T B_k
+
+    (fp64 tensor-core products; ``B_k``, rows ``g + c .. g + 2c`` of ``F_{k+1}``, gathered onto
+    the rows ``g .. g + c`` that ``A_k`` has in ``F_k``)."""
+
+    def __init__(self, F_ref, d_ref, *, n, b, g, c):
+        self.F, self.d, self.n, self.b, self.g, self.c = F_ref, d_ref, n, b, g, c
+        self.rows = lax.broadcasted_iota(jnp.int32, (TILE, TILE), 0)
+        self.cols = lax.broadcasted_iota(jnp.int32, (TILE, TILE), 1)
+
+    def start(self):
+        return ()
+
+    def _O(self, k, F_k):  # A_k^T B_k, zero for k < 0
+        g, c = self.g, self.c
+        A = jnp.where((self.rows >= g) & (self.rows < g + c), F_k, 0.0)
+        B = _gather(self.F, jnp.maximum(k + 1, 0), (TILE, TILE), g, c, self.b, k >= 0, src_row0=g + c)
+        return _matmul(A.T, B)
+
+    def blocks(self, k, carry, previous=False):
+        from jax.experimental.pallas import triton as plt
+
+        F = _gather(self.F, k, (TILE, TILE), 0, self.g + 2 * self.c, self.b)
+        i1 = lax.broadcasted_iota(jnp.int32, (TILE,), 0)
+        d = plt.load(self.d.at[0, k, jnp.minimum(i1, self.b - 1)], mask=i1 < self.b, other=0.0)
+        D = _matmul(F.T, F) + jnp.where(self.rows == self.cols, d[None, :], 0.0)
+        out = (D, self._O(k, F))
+        if previous:
+            out += (self._O(k - 1, _gather(self.F, jnp.maximum(k - 1, 0), (TILE, TILE), 0,
+                                           self.g + 2 * self.c, self.b)),)
+        return out, carry
+
+
+def _kernel(*refs, n, b, source, refine, barrier, interpret):
+    """One problem. In: the blocks (their refs first, read by ``source``, :class:`_StoredBlocks`
+    or :class:`_LeastSquaresBlocks`), then R (1, n, b, m); out: X (1, n, b, m),
+    Y (1, n, b, m) (the forward recursion's y), W (1, n, b, b) (``W_k = L_k^-1``) and
+    M (1, n + 1, b, b) (``M_k = L[k, k-1]``, ``M_0 = M_n = 0``). In registers every block is a
+    TILE x TILE tile, D's padding an identity; in global memory the blocks are unpadded.
 
     ``barrier()`` separates the passes: each reads global memory that the one before wrote,
     and a thread may read an entry another thread of the program wrote (Triton lays out a
     stored and a loaded tile differently), which the GPU makes visible only after a barrier
     (without them the H200 gave wrong solutions at 4 and 8 warps; benchmarks/RESULTS.md)."""
-    P, m, dtype = D_ref.shape[-1], R_ref.shape[-1], D_ref.dtype
+    *block_refs, R_ref, X_ref, Y_ref, W_ref, M_ref = refs
+    P, m, dtype = TILE, R_ref.shape[-1], R_ref.dtype
+    mp = _columns(m)
+    block, vec = (P, P), (P, mp)
+    load = lambda ref, k, where=True: _gather(ref, k, block, 0, b, b, where)
+    load_v = lambda ref, k, where=True: _gather(ref, k, vec, 0, b, m, where)
+    store = lambda ref, k, tile: _scatter(ref, k, tile, interpret)
     i1 = lax.broadcasted_iota(jnp.int32, (P,), 0)
-    rows = lax.broadcasted_iota(jnp.int32, (P, P), 0)
-    cols = lax.broadcasted_iota(jnp.int32, (P, P), 1)
+    rows = lax.broadcasted_iota(jnp.int32, block, 0)
+    cols = lax.broadcasted_iota(jnp.int32, block, 1)
+    pad_eye = jnp.where((rows == cols) & (rows >= b), 1.0, 0.0).astype(dtype)
+    src = source(*block_refs, n=n, b=b)
 
     def forward(k, carry):
-        M, y_prev = carry
-        S = D_ref[0, k] - _matmul(M, M.T)
+        M, y_prev, blocks = carry
+        (D, O), blocks = src.blocks(k, blocks)
+        S = D + pad_eye - _matmul(M, M.T)
 
         def column(j, c):  # L's column j from the reduced S; W <- E_j^-1 W
             S, W = c
@@ -83,25 +187,26 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine, ba
             return S - l[:, None] * l[None, :], W - u[:, None] * w[None, :]
 
         _, W = lax.fori_loop(0, b, column, (S, jnp.where(rows == cols, 1.0, 0.0).astype(dtype)))
-        W_ref[0, k] = W
-        M_next = _matmul(W, O_ref[0, k]).T
-        M_ref[0, k + 1] = M_next
-        y = _matvec(W, R_ref[0, k] - _matvec(M, y_prev))
-        Y_ref[0, k] = y
-        return M_next, y
+        store(W_ref, k, W)
+        M_next = _matmul(W, O).T
+        store(M_ref, k + 1, M_next)
+        y = _matvec(W, load_v(R_ref, k) - _matvec(M, y_prev))
+        store(Y_ref, k, y)
+        return M_next, y, blocks
 
-    M_ref[0, 0] = jnp.zeros((P, P), dtype)  # read by the refinement
-    lax.fori_loop(0, n, forward, (jnp.zeros((P, P), dtype), jnp.zeros((P, m), dtype)))
+    store(M_ref, 0, jnp.zeros(block, dtype))  # read by the refinement
+    lax.fori_loop(0, n, forward, (jnp.zeros(block, dtype), jnp.zeros(vec, dtype), src.start()))
     barrier()  # W, M, Y written; the backward pass reads them
 
     def backward(add):
         def body(kk, x_next):  # x_k = W_k^T (y_k - M_{k+1}^T x_{k+1}), into X (or added to it)
             k = n - 1 - kk
-            x = _matvec(W_ref[0, k], Y_ref[0, k] - _matvec(M_ref[0, k + 1], x_next, trans=True), trans=True)
-            X_ref[0, k] = X_ref[0, k] + x if add else x
+            x = _matvec(load(W_ref, k), load_v(Y_ref, k) - _matvec(load(M_ref, k + 1), x_next, trans=True),
+                        trans=True)
+            store(X_ref, k, load_v(X_ref, k) + x if add else x)
             return x
 
-        lax.fori_loop(0, n, body, jnp.zeros((P, m), dtype))
+        lax.fori_loop(0, n, body, jnp.zeros(vec, dtype))
 
     backward(False)
     if not refine:
@@ -110,15 +215,17 @@ def _kernel(D_ref, O_ref, R_ref, X_ref, Y_ref, W_ref, M_ref, *, n, b, refine, ba
 
     # One step of iterative refinement, with the factors in hand: the inverse factors cost
     # about 50 times the scan's backward error; the residual's solve removes it.
-    def refine(k, y_prev):  # y_k of the residual r_k - (H x)_k
-        x_at = lambda i: jnp.where((i >= 0) & (i < n), X_ref[0, jnp.clip(i, 0, n - 1)], 0.0)
-        Hx = (_matvec(D_ref[0, k], x_at(k)) + _matvec(O_ref[0, k], x_at(k + 1))
-              + _matvec(O_ref[0, jnp.maximum(k - 1, 0)], x_at(k - 1), trans=True))
-        y = _matvec(W_ref[0, k], R_ref[0, k] - Hx - _matvec(M_ref[0, k], y_prev))
-        Y_ref[0, k] = y
-        return y
+    def refine(k, carry):  # y_k of the residual r_k - (H x)_k
+        y_prev, blocks = carry
+        (D, O, O_prev), blocks = src.blocks(k, blocks, previous=True)
+        x_at = lambda i: load_v(X_ref, jnp.clip(i, 0, n - 1), (i >= 0) & (i < n))
+        Hx = (_matvec(D + pad_eye, x_at(k)) + _matvec(O, x_at(k + 1))
+              + _matvec(O_prev, x_at(k - 1), trans=True))
+        y = _matvec(load(W_ref, k), load_v(R_ref, k) - Hx - _matvec(load(M_ref, k), y_prev))
+        store(Y_ref, k, y)
+        return y, blocks
 
-    lax.fori_loop(0, n, refine, jnp.zeros((P, m), dtype))
+    lax.fori_loop(0, n, refine, (jnp.zeros(vec, dtype), src.start()))
     barrier()  # the residual's Y written; the second backward pass reads it
     backward(True)
 
@@ -131,81 +238,113 @@ def kernel_solve(D, O, R, interpret=None, *, num_warps=NUM_WARPS, refine=True):
     ``lax.platform_dependent``) and for blocks larger than ``TILE``; ``True``: the kernel in
     Pallas's interpreter (tests); ``False``: the Triton kernel. ``num_warps`` (a program's warps)
     and ``refine`` (the step of iterative refinement) are for benchmarks/step_profile.py."""
-    if D.shape[-1] > TILE:
-        return _scan_solve(D, O, R)
+    B, n, b, _ = D.shape
+    if n == 1:  # no coupling block: one zero block, so that O has a block to point at
+        O = jnp.zeros((B, 1, b, b), D.dtype)
+    return _dispatch(_StoredBlocks, (D, O), R, interpret, num_warps, refine,
+                     fits=b <= TILE, default=_scan_solve)
+
+
+def kernel_least_squares_solve(G, A, B, d, R, interpret=None, *, num_warps=NUM_WARPS, refine=True):
+    """Solve ``(J^T J + diag(d)) X = R`` for a batch of :class:`jaxdetumble.banded.LeastSquares`
+    matrices (G (Bt, n, g, b), A and B (Bt, n - 1, c, b), d (Bt, n, b), R (Bt, n, b, m)), the
+    blocks formed inside the kernel (:class:`_LeastSquaresBlocks`), never in global memory.
+    ``interpret`` as for :func:`kernel_solve`; where the kernel does not run (or J's rows do not
+    fit a tile, g + 2 c > TILE) the blocks are formed and solved by the scan."""
+    Bt, n, g, b = G.shape
+    c = A.shape[-2]
+    pad = lambda X, before, after: jnp.pad(X, ((0, 0), (before, after), (0, 0), (0, 0)))
+    # F_k = [G_k; A_k; B_{k-1}], k = 0 .. n (F_n = 0: the sweep's look-ahead)
+    F = jnp.concatenate([pad(G, 0, 1), pad(A, 0, 2), pad(B, 1, 1)], axis=2)
+
+    def default(F, d, R):
+        from jaxdetumble.banded import LeastSquares
+
+        return _scan_solve(*jax.vmap(lambda *f: LeastSquares(*f).blocks())(G, A, B, d), R)
+
+    source = functools.partial(_LeastSquaresBlocks, g=g, c=c)
+    return _dispatch(source, (F, d), R, interpret, num_warps, refine,
+                     fits=(b <= TILE) & (g + 2 * c <= TILE), default=default)
+
+
+def _dispatch(source, blocks, R, interpret, num_warps, refine, *, fits, default):
+    if not fits or R.shape[-1] > TILE:
+        return default(*blocks, R)
+    kernel = functools.partial(_pallas_solve, source, interpret=bool(interpret), num_warps=num_warps,
+                               refine=refine)
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
-            return _scan_solve(D, O, R)
-        kernel = functools.partial(_pallas_solve, interpret=False, num_warps=num_warps, refine=refine)
-        return lax.platform_dependent(D, O, R, cuda=kernel, default=_scan_solve)
-    return _pallas_solve(D, O, R, interpret, num_warps=num_warps, refine=refine)
+            return default(*blocks, R)
+        return lax.platform_dependent(*blocks, R, cuda=kernel, default=default)
+    return kernel(*blocks, R)
 
 
 def _scan_solve(D, O, R):
     from jaxdetumble.banded import solve_many
 
-    return jax.vmap(solve_many)(D, O, R)
+    return jax.vmap(solve_many)(D, O[:, :D.shape[1] - 1], R)
 
 
-def _pallas_solve(D, O, R, interpret, num_warps=NUM_WARPS, refine=True):
-    """The kernel over the batch, one program a problem, blocks padded to TILE x TILE (an
-    identity in the padding of D), right sides to a power of two of at least 2 columns."""
+def _pallas_solve(source, *args, interpret, num_warps=NUM_WARPS, refine=True):
+    """The kernel over the batch, one program a problem, the arrays as they are (the kernel
+    pads the blocks in registers)."""
     from jax.experimental import pallas as pl
 
-    B, n, b, _ = D.shape
-    m = R.shape[-1]
-    mp = max(2, 1 << (m - 1).bit_length())
-    pad = lambda a, *shape: jnp.pad(a, [(0, s - d) for d, s in zip(a.shape, a.shape[:1] + shape)])
-    D = pad(D, n, TILE, TILE) + jnp.diag((jnp.arange(TILE) >= b).astype(D.dtype))[None, None]
-    O = pad(O, n, TILE, TILE)  # O_{n-1} = 0
-    R = pad(R, n, TILE, mp)
-    spec = lambda *shape: pl.BlockSpec((1,) + shape, lambda g: (g,) + (0,) * len(shape))
-    out = lambda *shape: jax.ShapeDtypeStruct((B,) + shape, D.dtype)
+    R = args[-1]
+    B, n, b, m = R.shape
+    spec = lambda a: pl.BlockSpec((1,) + a[1:], lambda g: (g,) + (0,) * (len(a) - 1))
+    out = lambda *shape: jax.ShapeDtypeStruct((B,) + shape, R.dtype)
     kwargs, barrier = {}, lambda: None  # the interpreter runs a program sequentially
     if not interpret:
         from jax.experimental.pallas import triton as plt
 
         kwargs["compiler_params"] = plt.CompilerParams(num_warps=num_warps, num_stages=1)
         barrier = plt.debug_barrier  # __syncthreads: the program's threads see each other's stores
+    shapes = ((n, b, m), (n, b, m), (n, b, b), (n + 1, b, b))
     X, _, _, _ = pl.pallas_call(
-        functools.partial(_kernel, n=n, b=b, refine=refine, barrier=barrier),
-        out_shape=(out(n, TILE, mp), out(n, TILE, mp), out(n, TILE, TILE), out(n + 1, TILE, TILE)),
+        functools.partial(_kernel, n=n, b=b, source=source, refine=refine, barrier=barrier,
+                          interpret=interpret),
+        out_shape=tuple(out(*s) for s in shapes),
         grid=(B,),
-        in_specs=[spec(n, TILE, TILE), spec(n, TILE, TILE), spec(n, TILE, mp)],
-        out_specs=(spec(n, TILE, mp), spec(n, TILE, mp), spec(n, TILE, TILE), spec(n + 1, TILE, TILE)),
+        in_specs=[spec(a.shape) for a in args],
+        out_specs=tuple(spec((B,) + s) for s in shapes),
         interpret=interpret, name="block_tridiagonal_cholesky_solve", **kwargs,
-    )(D, O, R)
-    return X[:, :, :b, :m]
+    )(*args)
+    return X
 
 
 WARPS = (1, 2, 4, 8)
 
 
-def fused_solver(num_warps=None, refine=True):
+def fused_solver(num_warps=None, refine=True, least_squares=False):
     """``"fused"``: ``solve(D, O, R)``, H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by
     the fused kernel with ``num_warps`` warps a program (None: :data:`NUM_WARPS`) and, with
-    ``refine``, its step of iterative refinement; under
-    ``vmap`` one program a problem (one problem alone is a batch of one). (H200, B = 4000: the
-    solve 4.54 us a problem with 2 warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
+    ``refine``, its step of iterative refinement; ``least_squares``: ``solve(G, A, B, d, R)``
+    for ``H = J^T J + diag(d)`` (:func:`kernel_least_squares_solve`). Under ``vmap`` one
+    program a problem (one problem alone is a batch of one). (H200, B = 4000: the solve
+    4.54 us a problem with 2 warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
     warps = NUM_WARPS if num_warps is None else num_warps
     if warps not in WARPS:
         raise ValueError(f"num_warps={num_warps!r} must be one of {WARPS}")
-    return _fused_solver(warps, bool(refine))
+    return _fused_solver(warps, bool(refine), bool(least_squares))
 
 
 @functools.cache
-def _fused_solver(warps, refine):
+def _fused_solver(warps, refine, least_squares):
     """One solve function per variant (so that jit caches see the same function)."""
     kw = dict(num_warps=warps, refine=refine)
 
+    def batched(*args, **kw):  # looked up when traced (tests put the interpreter in)
+        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, **kw)
+
     @jax.custom_batching.custom_vmap
-    def solve(D, O, R):
-        return kernel_solve(D[None], O[None], R[None], **kw)[0]
+    def solve(*args):
+        return batched(*(a[None] for a in args), **kw)[0]
 
     @solve.def_vmap
-    def _vmap(axis_size, in_batched, D, O, R):
+    def _vmap(axis_size, in_batched, *args):
         full = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
-        return kernel_solve(*(full(a, bt) for a, bt in zip((D, O, R), in_batched)), **kw), True
+        return batched(*(full(a, bt) for a, bt in zip(args, in_batched)), **kw), True
 
     return solve
 

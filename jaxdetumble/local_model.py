@@ -108,3 +108,12 @@ class NodeModel:
         e = e.at[1:].add(rho * jnp.einsum("kci,kc->ki", self.B, self.t))
         corner = jnp.sum(self.mult * jnp.sum(self.rT**2, axis=1)) + rho * jnp.sum(self.t**2)
         return D, O, e, corner
+
+    def factors(self, rho, free):
+        """The rows of ``J`` with ``J^T J = free normal(rho) free`` (the node blocks of
+        :meth:`normal` with the rows and columns of fixed variables, ``free == 0``, removed):
+        node rows ``sqrt(mult) Jd`` and interval rows ``sqrt(rho) [A, B]``, for
+        :class:`jaxdetumble.banded.LeastSquares` (which adds the diagonal)."""
+        G = jnp.sqrt(self.mult)[:, None, None] * self.Jd * free[:, None, :]
+        s = jnp.sqrt(rho)
+        return G, s * self.A * free[:-1, None, :], s * self.B * free[1:, None, :]

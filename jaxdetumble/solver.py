@@ -83,6 +83,10 @@ class SolverOptions:
     # leave a backward error of ~2e-14 on the solver's badly conditioned normal matrix, the
     # refinement brings it to the scan's 4e-16 for a quarter of the solve's time (H200).
     kernel_refine: bool = True
+    # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
+    # registers (banded.LeastSquares), so they never pass through global memory (False: the
+    # blocks are formed by XLA and stored, as for the exact Hessian).
+    kernel_least_squares: bool = True
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
     exact_after: int = 5
@@ -113,8 +117,9 @@ class SolverOptions:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
-        if not isinstance(self.kernel_refine, bool):
-            raise ValueError(f"kernel_refine={self.kernel_refine!r} must be True or False")
+        for name in ("kernel_refine", "kernel_least_squares"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
@@ -160,6 +165,14 @@ def _gradient(nlp: NLP, d, lam, rho):
     """Gradient of Phi = f + lam^T c + rho/2 |c|^2 in node blocks and T."""
     gZ, gT = d.gradient(lam + rho * d.c)
     return gZ, gT + nlp.w1 * nlp.T_scale / nlp.cost_scale
+
+
+def _least_squares(opts: SolverOptions, d):
+    """Whether the step's matrix goes to the solve as J's rows (:class:`banded.LeastSquares`):
+    Gauss-Newton with the node model, on the fused kernel, which then never stores the blocks
+    (H200: ... ; elsewhere the blocks are formed as before)."""
+    return (opts.kernel_least_squares and opts.hessian == "gauss-newton" and hasattr(d, "factors")
+            and banded.resolve_method(opts.linear_solver) == "fused")
 
 
 def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho, exact):
@@ -344,11 +357,13 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     sigZ_l = jnp.where(uZ > lZ, s.Z.zl / jnp.where(uZ > lZ, s.Z.z - lZ, 1.0), 0.0)
     sigZ_u = jnp.where(uZ > lZ, s.Z.zu / jnp.where(uZ > lZ, uZ - s.Z.z, 1.0), 0.0)
     fixed = (uZ <= lZ).astype(D.dtype)
-    eye = jnp.eye(D.shape[-1], dtype=D.dtype)
     free = 1.0 - fixed
-    Dm = free[:, :, None] * D * free[:, None, :]
-    Dm = Dm + jax.vmap(jnp.diag)(sigZ_l + sigZ_u + s.mu * free + fixed)
-    Om = free[:-1, :, None] * O * free[1:, None, :]
+    diag = sigZ_l + sigZ_u + s.mu * free + fixed
+    if _least_squares(opts, d):  # the fused kernel forms the blocks from J's rows itself
+        Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag), None
+    else:
+        Dm = free[:, :, None] * D * free[:, None, :] + jax.vmap(jnp.diag)(diag)
+        Om = free[:-1, :, None] * O * free[1:, None, :]
     bgZ = _barrier_gradient(s.Z, gZ, lZ, uZ, beta)
     if nlp.free_time:
         sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)

@@ -2,6 +2,7 @@
 kernel itself in the interpreter against dense solves, its lowering to one Triton kernel for
 CUDA, and its vmap rule."""
 
+import re
 from unittest import mock
 
 import jax
@@ -46,9 +47,50 @@ def test_an_indefinite_problem_spoils_only_itself():
     np.testing.assert_allclose(x[[0, 2]], X[[0, 2]], rtol=1e-11, atol=1e-12)
 
 
+def _least_squares(n, g, c, b, B, m, seed):
+    """B random LeastSquares matrices (batch first), right sides and dense solutions."""
+    rng = np.random.default_rng(seed)
+    G, A, Bm = rng.normal(size=(B, n, g, b)), rng.normal(size=(B, n - 1, c, b)), rng.normal(size=(B, n - 1, c, b))
+    d = rng.uniform(0.1, 2.0, size=(B, n, b))
+    R = rng.normal(size=(B, n, b, m))
+    X, H = [], []
+    for i in range(B):
+        J = np.zeros((n * g + (n - 1) * c, n * b))
+        for k in range(n):
+            J[k * g:(k + 1) * g, k * b:(k + 1) * b] = G[i, k]
+        for k in range(n - 1):
+            rows = slice(n * g + k * c, n * g + (k + 1) * c)
+            J[rows, k * b:(k + 1) * b], J[rows, (k + 1) * b:(k + 2) * b] = A[i, k], Bm[i, k]
+        H.append(J.T @ J + np.diag(d[i].reshape(-1)))
+        X.append(np.linalg.solve(H[-1], R[i].reshape(n * b, m)).reshape(n, b, m))
+    return (G, A, Bm, d), R, np.stack(X), np.stack(H)
+
+
+def test_least_squares_blocks_are_the_normal_matrix():
+    """``LeastSquares.blocks`` is ``J^T J + diag(d)`` of the dense block-bidiagonal J."""
+    factors, _, _, H = _least_squares(4, 2, 3, 5, 2, 1, 7)
+    for i in range(2):
+        D, O = banded.LeastSquares(*(jnp.asarray(f[i]) for f in factors)).blocks()
+        np.testing.assert_allclose(np.asarray(banded.to_dense(D, O)), H[i], rtol=1e-13, atol=1e-12)
+
+
+@pytest.mark.parametrize("n, g, c, b, B, m", [(1, 2, 3, 4, 2, 1), (5, 1, 2, 3, 3, 2), (6, 6, 12, 18, 2, 2)])
+def test_least_squares_kernel_in_the_interpreter(n, g, c, b, B, m):
+    """The kernel that forms the blocks from J's rows in registers (interpreter) solves
+    ``(J^T J + diag d) X = R`` as a dense solve does, and as the scan does from the formed blocks."""
+    factors, R, X, _ = _least_squares(n, g, c, b, B, m, 11 + n)
+    args = [jnp.asarray(a) for a in factors]
+    x = banded_kernel.kernel_least_squares_solve(*args, jnp.asarray(R), interpret=True)
+    np.testing.assert_allclose(np.asarray(x), X, rtol=1e-10, atol=1e-10)
+    # without the interpreter on the CPU: the blocks formed and solved by the scan
+    x_scan = banded_kernel.kernel_least_squares_solve(*args, jnp.asarray(R))
+    np.testing.assert_allclose(np.asarray(x_scan), X, rtol=1e-10, atol=1e-10)
+
+
 def test_lowers_to_one_triton_kernel_for_cuda():
     """For an NVIDIA GPU the whole solve of N = 50 blocks of 18 x 18 is one Triton kernel
-    launch (lowered here without a GPU), over 32 x 32 tiles, one program a problem."""
+    launch (lowered here without a GPU), one program a problem, that takes and keeps the
+    blocks unpadded in global memory (its 32 x 32 register tiles are masked gathers)."""
     n, b, B = 51, 18, 40
     args = (jnp.ones((B, n, b, b)), jnp.zeros((B, n - 1, b, b)), jnp.ones((B, n, b, 1)))
     target = "__gpu$xla.gpu.triton"
@@ -58,8 +100,19 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     )(*args)
     text = exported.mlir_module()
     assert text.count(f"@{target}") == 1
-    assert "tensor<40x51x32x32xf64>" in text  # blocks padded to the register tile
+    tensors = set(re.findall(r"tensor<[0-9x]+xf64>", text))
+    assert tensors == {"tensor<40x51x18x18xf64>", "tensor<40x50x18x18xf64>",  # D, O (in)
+                       "tensor<40x51x18x1xf64>", "tensor<40x52x18x18xf64>"}  # R, X, Y; W; M
     assert exported.out_avals[0].shape == (B, n, b, 1)
+    # the least-squares form: J's rows in; no coupling blocks O (n - 1, b, b) are formed
+    G, A = jnp.ones((B, n, 6, b)), jnp.ones((B, n - 1, 12, b))
+    exported = jax.export.export(
+        jax.jit(lambda G, A, d, R: banded_kernel.kernel_least_squares_solve(G, A, A, d, R, interpret=False)),
+        platforms=["cuda"], disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(target)],
+    )(G, A, jnp.ones((B, n, b)), jnp.ones((B, n, b, 2)))
+    text = exported.mlir_module()
+    assert text.count(f"@{target}") == 1
+    assert "tensor<40x50x18x18xf64>" not in set(re.findall(r"tensor<[0-9x]+xf64>", text))
 
 
 @pytest.mark.parametrize("refine, barriers", [(True, 3), (False, 1)])
@@ -99,13 +152,16 @@ def test_kernel_refine_reaches_the_kernel(monkeypatch):
     badly conditioned solve; bad values are refused by name."""
     sc = jd.load_scenario("paper")
     p = _nlp.build_nlp(sc, "trapezoidal", 4)
-    seen, kernel = [], banded_kernel.kernel_solve
+    seen = []
 
-    def recorded(*a, **kw):
-        seen.append(kw.get("refine"))
-        return kernel(*a, **{**kw, "interpret": True})
+    def recorded(kernel):
+        def run(*a, **kw):
+            seen.append(kw.get("refine"))
+            return kernel(*a, **{**kw, "interpret": True})
+        return run
 
-    monkeypatch.setattr(banded_kernel, "kernel_solve", recorded)
+    for name in ("kernel_solve", "kernel_least_squares_solve"):  # the solver uses the second
+        monkeypatch.setattr(banded_kernel, name, recorded(getattr(banded_kernel, name)))
     steps = []
     for refine in (True, False):
         opts = solver.SolverOptions(linear_solver="fused", kernel_refine=refine, max_iterations=7)
@@ -177,7 +233,8 @@ def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
 
     import jaxdetumble as jd
 
-    monkeypatch.setattr(banded_kernel, "kernel_solve", functools.partial(banded_kernel.kernel_solve, interpret=True))
+    for name in ("kernel_solve", "kernel_least_squares_solve"):
+        monkeypatch.setattr(banded_kernel, name, functools.partial(getattr(banded_kernel, name), interpret=True))
     sc = jd.load_scenario("paper")
     # max_iterations: an options value of its own, so no program compiled without the kernel is reused
     fused, scan = (jd.SolverOptions(linear_solver=m, max_iterations=499) for m in ("fused", "scan"))
