@@ -37,6 +37,9 @@
 #                                     with stored blocks, without refinement, and with the scan;
 #                                     B = 100,000 (one memory-sized chunk) with the fastest fused
 #                                     variant (about 7 minutes)
+#   bash benchmarks/gpu_run.sh rowsq  the same in about 4 minutes: step_profile at B = 4000 only,
+#                                     the queue at B = 10,000 from J's rows and from stored
+#                                     blocks, then B = 100,000 with the faster
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -74,6 +77,17 @@ if [ "$PART" = warps ]; then  # the kernel's warps in the queue (about 5 minutes
   bt 100 queue_w4 queue --linear-solver fused --no-ceilings
   bt 100 queue_w2 queue --linear-solver fused --kernel-warps 2 --no-ceilings
   bt 120 queue100k_w2 queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused --kernel-warps 2 --no-ceilings
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = rowsq ]; then
+  echo "== profile $(date -u +%T)" >> "$LOG"
+  timeout 90 python3 -m benchmarks.step_profile --device gpu --batch-sizes 4000 --repeats 10 \
+    --parts "solver step" "fused kernel" --exclude lanes cyclic "8 warps" > "$OUT/step.md" 2>> "$LOG"
+  bt 60 queue_rows queue --linear-solver fused --no-ceilings; r1=$(rate)
+  bt 60 queue_stored queue --linear-solver fused --kernel-stored-blocks --no-ceilings; r2=$(rate)
+  best=""; python3 -c "import sys; sys.exit(float('${r1:-0}') < float('${r2:-0}'))" || best=--kernel-stored-blocks
+  echo "== best fused: '$best' ($r1 / $r2)" >> "$LOG"
+  bt 100 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $best --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = rows ]; then
