@@ -79,47 +79,42 @@ if [ "$PART" = warps ]; then  # the kernel's warps in the queue (about 5 minutes
   bt 120 queue100k_w2 queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused --kernel-warps 2 --no-ceilings
   ls -la "$OUT"; exit 0
 fi
-if [ "$PART" = rowsq ]; then
+profile() {  # profile LIMIT SIZES... -- PARTS...: step_profile of the parts (not those named in
+  # $EXCLUDE) at the batch sizes, into step.md
+  local limit=$1 sizes=(); shift
+  while [ "$1" != -- ]; do sizes+=("$1"); shift; done; shift
   echo "== profile $(date -u +%T)" >> "$LOG"
-  timeout 90 python3 -m benchmarks.step_profile --device gpu --batch-sizes 4000 --repeats 10 \
-    --parts "solver step" "fused kernel" --exclude lanes cyclic "8 warps" > "$OUT/step.md" 2>> "$LOG"
-  bt 60 queue_rows queue --linear-solver fused --no-ceilings; r1=$(rate)
-  bt 60 queue_stored queue --linear-solver fused --kernel-stored-blocks --no-ceilings; r2=$(rate)
-  best=""; python3 -c "import sys; sys.exit(float('${r1:-0}') < float('${r2:-0}'))" || best=--kernel-stored-blocks
-  echo "== best fused: '$best' ($r1 / $r2)" >> "$LOG"
-  bt 100 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $best --no-ceilings
+  timeout "$limit" python3 -m benchmarks.step_profile --device gpu --batch-sizes "${sizes[@]}" --repeats 10 \
+    --parts "$@" --exclude lanes cyclic $EXCLUDE > "$OUT/step.md" 2>> "$LOG"
+}
+best_of() {  # best_of LIMIT NAME:ARGS...: the fused queue at B = 10,000 for each variant; BEST:
+  # the fastest variant's arguments
+  local limit=$1 bestr=0 r v; shift; BEST=""
+  for v in "$@"; do
+    bt "$limit" "queue_${v%%:*}" queue --linear-solver fused ${v#*:} --no-ceilings; r=$(rate)
+    python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; BEST="${v#*:}"; }
+  done
+  echo "== best fused: '$BEST' ($bestr/s)" >> "$LOG"
+}
+PARTS=("Gauss-Newton model" "normal matrix" "solver step" "fused kernel")
+if [ "$PART" = rowsq ]; then
+  EXCLUDE="8 warps" profile 90 4000 -- "solver step" "fused kernel"
+  best_of 60 "rows:" "stored:--kernel-stored-blocks"
+  bt 100 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = rows ]; then
-  echo "== profile $(date -u +%T)" >> "$LOG"
-  timeout 150 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
-    --parts "Gauss-Newton model" "normal matrix" "solver step" "fused kernel" --exclude lanes cyclic \
-    > "$OUT/step.md" 2>> "$LOG"
-  best=""; bestr=0
-  for v in "rows:" "stored:--kernel-stored-blocks" "rows_norefine:--no-kernel-refine"; do
-    bt 75 queue_${v%%:*} queue --linear-solver fused ${v#*:} --no-ceilings; r=$(rate)
-    python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; best="${v#*:}"; }
-  done
+  profile 150 1 4000 -- "${PARTS[@]}"
+  best_of 75 "rows:" "stored:--kernel-stored-blocks" "rows_norefine:--no-kernel-refine"
   bt 75 queue_scan queue --linear-solver scan --no-ceilings
-  echo "== best fused: '$best' ($bestr/s)" >> "$LOG"
-  bt 120 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $best --no-ceilings
+  bt 120 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = knobs ]; then
-  echo "== profile $(date -u +%T)" >> "$LOG"
-  timeout 110 python3 -m benchmarks.step_profile --device gpu --batch-sizes 1 4000 --repeats 10 \
-    --parts "Gauss-Newton model" "normal matrix" "solver step" "fused kernel" --exclude lanes cyclic \
-    > "$OUT/step.md" 2>> "$LOG"
-  best=""; bestr=0
-  for w in 4 2; do
-    for rf in "" --no-kernel-refine; do
-      name=queue_w$w${rf:+_norefine}
-      bt 70 $name queue --linear-solver fused --kernel-warps $w $rf --no-ceilings; r=$(rate)
-      python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; best="--kernel-warps $w $rf"; }
-    done
-  done
-  echo "== best: $best ($bestr/s)" >> "$LOG"
-  bt 110 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $best --no-ceilings
+  profile 110 1 4000 -- "${PARTS[@]}"
+  best_of 70 "w4:--kernel-warps 4" "w4_norefine:--kernel-warps 4 --no-kernel-refine" \
+    "w2:--kernel-warps 2" "w2_norefine:--kernel-warps 2 --no-kernel-refine"
+  bt 110 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = fused ]; then
