@@ -40,6 +40,9 @@
 #   bash benchmarks/gpu_run.sh rowsq  the same in about 4 minutes: step_profile at B = 4000 only,
 #                                     the queue at B = 10,000 from J's rows and from stored
 #                                     blocks, then B = 100,000 with the faster
+#   bash benchmarks/gpu_run.sh mini   about 3 minutes: step_profile of the fused steps and kernels
+#                                     at B = 4000, the queue at B = 10,000 from J's rows and from
+#                                     stored blocks
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -97,6 +100,11 @@ best_of() {  # best_of LIMIT NAME:ARGS...: the fused queue at B = 10,000 for eac
   echo "== best fused: '$BEST' ($bestr/s)" >> "$LOG"
 }
 PARTS=("Gauss-Newton model" "normal matrix" "solver step" "fused kernel")
+if [ "$PART" = mini ]; then
+  EXCLUDE="8 warps" profile 70 4000 -- "fused"
+  best_of 50 "rows:" "stored:--kernel-stored-blocks"
+  ls -la "$OUT"; exit 0
+fi
 if [ "$PART" = rowsq ]; then
   EXCLUDE="8 warps" profile 90 4000 -- "solver step" "fused kernel"
   best_of 60 "rows:" "stored:--kernel-stored-blocks"
