@@ -96,18 +96,21 @@ class _StoredBlocks:
     def __init__(self, D_ref, O_ref, *, n, b):
         self.D, self.O, self.n, self.b = D_ref, O_ref, n, b
 
-    def start(self):
-        return ()
+    def diagonal(self, k):
+        """``D_k`` as a register tile (its padding zero)."""
+        return _gather(self.D, k, (TILE, TILE), 0, self.b, self.b)
 
-    def _O(self, k):
+    def coupling(self, k):
+        """``O_k`` as a register tile, zero for k outside ``0 .. n - 2`` (loaded where it is
+        used: a tile kept live across the column loop costs registers)."""
         n = self.n
         return _gather(self.O, jnp.clip(k, 0, max(n - 2, 0)), (TILE, TILE), 0, self.b, self.b,
                        (k >= 0) & (k < n - 1))
 
-    def blocks(self, k, carry, previous=False):
-        """``D_k, O_k`` (and ``O_{k-1}``) as register tiles, and the sweep's next carry."""
-        D = _gather(self.D, k, (TILE, TILE), 0, self.b, self.b)
-        return (D, self._O(k)) + ((self._O(k - 1),) if previous else ()), carry
+    def matvec(self, k, x_at):
+        """``(H x)_k`` for ``x_at(i)``, the tile of ``x_i`` (zero outside ``0 .. n - 1``)."""
+        return (_matvec(self.diagonal(k), x_at(k)) + _matvec(self.coupling(k), x_at(k + 1))
+                + _matvec(self.coupling(k - 1), x_at(k - 1), trans=True))
 
 
 class _LeastSquaresBlocks:
@@ -118,34 +121,43 @@ class _LeastSquaresBlocks:
         D_k = F_k^T F_k + diag(d_k),   O_k = A_k^T B_k
 
     (fp64 tensor-core products; ``B_k``, rows ``g + c .. g + 2c`` of ``F_{k+1}``, gathered onto
-    the rows ``g .. g + c`` that ``A_k`` has in ``F_k``)."""
+    the rows ``g .. g + c`` that ``A_k`` has in ``F_k``). ``H x`` is ``J^T (J x) + d x``."""
 
     def __init__(self, F_ref, d_ref, *, n, b, g, c):
         self.F, self.d, self.n, self.b, self.g, self.c = F_ref, d_ref, n, b, g, c
         self.rows = lax.broadcasted_iota(jnp.int32, (TILE, TILE), 0)
         self.cols = lax.broadcasted_iota(jnp.int32, (TILE, TILE), 1)
 
-    def start(self):
-        return ()
+    def _F(self, k):
+        return _gather(self.F, k, (TILE, TILE), 0, self.g + 2 * self.c, self.b)
 
-    def _O(self, k, F_k):  # A_k^T B_k, zero for k < 0
+    def _shifted(self, k, part):  # B_k onto A's rows (part 1), A_k onto B's rows (part -1)
         g, c = self.g, self.c
-        A = jnp.where((self.rows >= g) & (self.rows < g + c), F_k, 0.0)
-        B = _gather(self.F, jnp.maximum(k + 1, 0), (TILE, TILE), g, c, self.b, k >= 0, src_row0=g + c)
-        return _matmul(A.T, B)
+        row0, src = (g, g + c) if part == 1 else (g + c, g)
+        k_src = k + 1 if part == 1 else k
+        return _gather(self.F, jnp.clip(k_src, 0, self.n), (TILE, TILE), row0, c, self.b,
+                       (k >= 0) & (k < self.n - 1), src_row0=src)
 
-    def blocks(self, k, carry, previous=False):
+    def _d(self, k):
         from jax.experimental.pallas import triton as plt
 
-        F = _gather(self.F, k, (TILE, TILE), 0, self.g + 2 * self.c, self.b)
         i1 = lax.broadcasted_iota(jnp.int32, (TILE,), 0)
-        d = plt.load(self.d.at[0, k, jnp.minimum(i1, self.b - 1)], mask=i1 < self.b, other=0.0)
-        D = _matmul(F.T, F) + jnp.where(self.rows == self.cols, d[None, :], 0.0)
-        out = (D, self._O(k, F))
-        if previous:
-            out += (self._O(k - 1, _gather(self.F, jnp.maximum(k - 1, 0), (TILE, TILE), 0,
-                                           self.g + 2 * self.c, self.b)),)
-        return out, carry
+        return plt.load(self.d.at[0, k, jnp.minimum(i1, self.b - 1)], mask=i1 < self.b, other=0.0)
+
+    def diagonal(self, k):
+        F = self._F(k)
+        return _matmul(F.T, F) + jnp.where(self.rows == self.cols, self._d(k)[None, :], 0.0)
+
+    def coupling(self, k):
+        g, c = self.g, self.c
+        A = jnp.where((self.rows >= g) & (self.rows < g + c), self._F(k), 0.0)
+        return _matmul(A.T, self._shifted(k, 1))
+
+    def matvec(self, k, x_at):
+        F, x = self._F(k), x_at(k)
+        # (J x) on the rows of F_k: G_k x_k, A_k x_k + B_k x_{k+1}, A_{k-1} x_{k-1} + B_{k-1} x_k
+        Jx = _matvec(F, x) + _matvec(self._shifted(k, 1), x_at(k + 1)) + _matvec(self._shifted(k - 1, -1), x_at(k - 1))
+        return _matvec(F, Jx, trans=True) + self._d(k)[:, None] * x
 
 
 def _kernel(*refs, n, b, source, refine, barrier, interpret):
@@ -173,9 +185,8 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
     src = source(*block_refs, n=n, b=b)
 
     def forward(k, carry):
-        M, y_prev, blocks = carry
-        (D, O), blocks = src.blocks(k, blocks)
-        S = D + pad_eye - _matmul(M, M.T)
+        M, y_prev = carry
+        S = src.diagonal(k) + pad_eye - _matmul(M, M.T)
 
         def column(j, c):  # L's column j from the reduced S; W <- E_j^-1 W
             S, W = c
@@ -188,14 +199,14 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
 
         _, W = lax.fori_loop(0, b, column, (S, jnp.where(rows == cols, 1.0, 0.0).astype(dtype)))
         store(W_ref, k, W)
-        M_next = _matmul(W, O).T
+        M_next = _matmul(W, src.coupling(k)).T
         store(M_ref, k + 1, M_next)
         y = _matvec(W, load_v(R_ref, k) - _matvec(M, y_prev))
         store(Y_ref, k, y)
-        return M_next, y, blocks
+        return M_next, y
 
     store(M_ref, 0, jnp.zeros(block, dtype))  # read by the refinement
-    lax.fori_loop(0, n, forward, (jnp.zeros(block, dtype), jnp.zeros(vec, dtype), src.start()))
+    lax.fori_loop(0, n, forward, (jnp.zeros(block, dtype), jnp.zeros(vec, dtype)))
     barrier()  # W, M, Y written; the backward pass reads them
 
     def backward(add):
@@ -215,17 +226,13 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
 
     # One step of iterative refinement, with the factors in hand: the inverse factors cost
     # about 50 times the scan's backward error; the residual's solve removes it.
-    def refine(k, carry):  # y_k of the residual r_k - (H x)_k
-        y_prev, blocks = carry
-        (D, O, O_prev), blocks = src.blocks(k, blocks, previous=True)
+    def refine(k, y_prev):  # y_k of the residual r_k - (H x)_k
         x_at = lambda i: load_v(X_ref, jnp.clip(i, 0, n - 1), (i >= 0) & (i < n))
-        Hx = (_matvec(D + pad_eye, x_at(k)) + _matvec(O, x_at(k + 1))
-              + _matvec(O_prev, x_at(k - 1), trans=True))
-        y = _matvec(load(W_ref, k), load_v(R_ref, k) - Hx - _matvec(load(M_ref, k), y_prev))
+        y = _matvec(load(W_ref, k), load_v(R_ref, k) - src.matvec(k, x_at) - _matvec(load(M_ref, k), y_prev))
         store(Y_ref, k, y)
-        return y, blocks
+        return y
 
-    lax.fori_loop(0, n, refine, (jnp.zeros(vec, dtype), src.start()))
+    lax.fori_loop(0, n, refine, jnp.zeros(vec, dtype))
     barrier()  # the residual's Y written; the second backward pass reads it
     backward(True)
 
