@@ -11,6 +11,11 @@ as one Pallas kernel in which one program (4 warps) solves one problem:
 
 - every block is a 32 x 32 register tile (the 18 x 18 blocks padded with an identity), so the
   products ``M M^T`` and ``W O`` are matrix products (fp64 tensor-core MMA on the H100/H200);
+  in global memory the blocks are unpadded (masked gathers and scatters, :func:`_gather`);
+- the blocks come from one of two sources: as stored (:class:`_StoredBlocks`,
+  :func:`kernel_solve`), or formed in registers from the rows of a block-bidiagonal J for
+  ``H = J^T J + diag(d)`` (:class:`_LeastSquaresBlocks`, :func:`kernel_least_squares_solve`:
+  the solver's Gauss-Newton matrix, whose blocks then never pass through global memory);
 - ``L_k`` and ``W_k`` come out of one loop of ``b`` rank-one updates: column ``j`` of the reduced
   ``S`` is column ``j`` of ``L`` over its root pivot, and ``W <- E_j^-1 W`` with
   ``E_j = I + (l_j - e_j) e_j^T`` (``L = E_0 E_1 ... E_{b-1}``), so no triangular solve is left;
@@ -24,8 +29,8 @@ a few library kernels for each of its ``3 n`` dependent steps (on the H100 at B 
 solve is 4.6 of an 8.1 us step per problem; benchmarks/RESULTS.md). The first kernel (session 9:
 one GPU thread a problem, 32 problems a warp) was correct but latency-bound: 25 ms a solve, slower
 than the scan at B = 1 and 4000. On an NVIDIA GPU the kernel is compiled by Triton
-(``benchmarks/kernel_compile.py`` compiles it without a GPU: about 3 s, 128 registers, no
-spills); elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the
+(``benchmarks/kernel_compile.py`` compiles it without a GPU: about 3 s; 128 registers with
+stored blocks, 220 from J's rows, at 4 warps); elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the
 kernel in Pallas's interpreter.
 
 A failed factorisation (not positive definite) gives non-finite entries, as in ``banded``; they
