@@ -99,12 +99,13 @@ def main(argv=None):
     fused_opts = solver.SolverOptions(linear_solver="fused")
     stored_opts = solver.SolverOptions(linear_solver="fused", kernel_least_squares=False)
     s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
-    D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
+    model = _nlp.local_model(p, s.Z.z, s.T.z)
+    D, O, _, _ = model.normal(s.rho)
     D = D + 1e-3 * jnp.eye(D.shape[-1])  # a damping that makes it positive definite
-    # the same matrix by J's rows (banded.LeastSquares: the fused kernel's Gauss-Newton form)
+    # the damped matrix as the solver factors it (the fixed variables' rows and columns an
+    # identity, plus the damping), by J's rows (banded.LeastSquares: the kernel's Gauss-Newton form)
     free = (p.upper > p.lower).astype(D.dtype)
-    ls = banded.LeastSquares(*_nlp.local_model(p, s.Z.z, s.T.z).factors(s.rho, free),
-                             1e-3 + (1.0 - free))
+    ls = banded.LeastSquares(*model.factors(s.rho, free), 1e-3 + (1.0 - free))
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2]))
     lanes = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "lanes")[0])
     fused = jax.vmap(lambda D, O, r: banded.solve(D, O, r, "fused")[0])

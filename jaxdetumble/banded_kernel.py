@@ -250,10 +250,12 @@ def kernel_solve(D, O, R, interpret=None, *, num_warps=NUM_WARPS, refine=True):
     ``lax.platform_dependent``) and for blocks larger than ``TILE``; ``True``: the kernel in
     Pallas's interpreter (tests); ``False``: the Triton kernel. ``num_warps`` (a program's warps)
     and ``refine`` (the step of iterative refinement) are for benchmarks/step_profile.py."""
-    B, n, b, _ = D.shape
-    if n == 1:  # no coupling block: one zero block, so that O has a block to point at
-        O = jnp.zeros((B, 1, b, b), D.dtype)
-    return _dispatch(_StoredBlocks, (D, O), R, interpret, num_warps, refine,
+    b = D.shape[-1]
+
+    def prepare(D, O, R):  # n = 1: one zero coupling block, so that O has a block to point at
+        return D, (O if O.shape[1] else jnp.zeros(D.shape[:1] + (1, b, b), D.dtype)), R
+
+    return _dispatch(_StoredBlocks, prepare, (D, O, R), interpret, num_warps, refine,
                      fits=b <= TILE, default=_scan_solve)
 
 
@@ -263,38 +265,42 @@ def kernel_least_squares_solve(G, A, B, d, R, interpret=None, *, num_warps=NUM_W
     blocks formed inside the kernel (:class:`_LeastSquaresBlocks`), never in global memory.
     ``interpret`` as for :func:`kernel_solve`; where the kernel does not run (or J's rows do not
     fit a tile, g + 2 c > TILE) the blocks are formed and solved by the scan."""
-    Bt, n, g, b = G.shape
-    c = A.shape[-2]
-    pad = lambda X, before, after: jnp.pad(X, ((0, 0), (before, after), (0, 0), (0, 0)))
-    # F_k = [G_k; A_k; B_{k-1}], k = 0 .. n (F_n = 0: the sweep's look-ahead)
-    F = jnp.concatenate([pad(G, 0, 1), pad(A, 0, 2), pad(B, 1, 1)], axis=2)
+    g, b, c = G.shape[-2], G.shape[-1], A.shape[-2]
 
-    def default(F, d, R):
+    def prepare(G, A, B, d, R):  # F_k = [G_k; A_k; B_{k-1}], k = 0 .. n (F_n = 0: the look-ahead)
+        pad = lambda X, before, after: jnp.pad(X, ((0, 0), (before, after), (0, 0), (0, 0)))
+        return jnp.concatenate([pad(G, 0, 1), pad(A, 0, 2), pad(B, 1, 1)], axis=2), d, R
+
+    def default(G, A, B, d, R):
         from jaxdetumble.banded import LeastSquares
 
         return _scan_solve(*jax.vmap(lambda *f: LeastSquares(*f).blocks())(G, A, B, d), R)
 
-    source = functools.partial(_LeastSquaresBlocks, g=g, c=c)
-    return _dispatch(source, (F, d), R, interpret, num_warps, refine,
-                     fits=(b <= TILE) & (g + 2 * c <= TILE), default=default)
+    return _dispatch(functools.partial(_LeastSquaresBlocks, g=g, c=c), prepare, (G, A, B, d, R),
+                     interpret, num_warps, refine, fits=(b <= TILE) & (g + 2 * c <= TILE), default=default)
 
 
-def _dispatch(source, blocks, R, interpret, num_warps, refine, *, fits, default):
-    if not fits or R.shape[-1] > TILE:
-        return default(*blocks, R)
-    kernel = functools.partial(_pallas_solve, source, interpret=bool(interpret), num_warps=num_warps,
-                               refine=refine)
+def _dispatch(source, prepare, args, interpret, num_warps, refine, *, fits, default):
+    """``default(*args)`` where the kernel does not run, else the kernel with the block
+    ``source`` on ``prepare(*args)`` (the arrays its refs see)."""
+    if not fits or args[-1].shape[-1] > TILE:
+        return default(*args)
+
+    def kernel(*args):
+        return _pallas_solve(source, *prepare(*args), interpret=bool(interpret), num_warps=num_warps,
+                             refine=refine)
+
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
-            return default(*blocks, R)
-        return lax.platform_dependent(*blocks, R, cuda=kernel, default=default)
-    return kernel(*blocks, R)
+            return default(*args)
+        return lax.platform_dependent(*args, cuda=kernel, default=default)
+    return kernel(*args)
 
 
 def _scan_solve(D, O, R):
     from jaxdetumble.banded import solve_many
 
-    return jax.vmap(solve_many)(D, O[:, :D.shape[1] - 1], R)
+    return jax.vmap(solve_many)(D, O, R)
 
 
 def _pallas_solve(source, *args, interpret, num_warps=NUM_WARPS, refine=True):
@@ -346,8 +352,8 @@ def _fused_solver(warps, refine, least_squares):
     """One solve function per variant (so that jit caches see the same function)."""
     kw = dict(num_warps=warps, refine=refine)
 
-    def batched(*args, **kw):  # looked up when traced (tests put the interpreter in)
-        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, **kw)
+    def batched(*args, **options):  # looked up when traced (tests put the interpreter in)
+        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, **options)
 
     @jax.custom_batching.custom_vmap
     def solve(*args):

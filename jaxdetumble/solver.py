@@ -170,7 +170,8 @@ def _gradient(nlp: NLP, d, lam, rho):
 def _least_squares(opts: SolverOptions, d):
     """Whether the step's matrix goes to the solve as J's rows (:class:`banded.LeastSquares`):
     Gauss-Newton with the node model, on the fused kernel, which then never stores the blocks
-    (H200: ... ; elsewhere the blocks are formed as before)."""
+    (unmeasured on a GPU as yet: benchmarks/RESULTS.md, session 13). Elsewhere the blocks are
+    formed by the model's ``normal`` and masked as before, so the CPU iterates stay the same."""
     return (opts.kernel_least_squares and opts.hessian == "gauss-newton" and hasattr(d, "factors")
             and banded.resolve_method(opts.linear_solver) == "fused")
 
