@@ -29,7 +29,8 @@
 #                                     with and without the kernel's refinement
 #                                     (SolverOptions.kernel_warps, kernel_refine), then
 #                                     B = 100,000 in one memory-sized chunk with the fastest
-#                                     (about 6 minutes)
+#                                     (about 6 minutes); `knobs ARGS` adds ARGS to every
+#                                     variant (`knobs --kernel-stored-blocks`)
 #   bash benchmarks/gpu_run.sh rows   the fused kernel that forms the Gauss-Newton blocks from J's
 #                                     rows (SolverOptions.kernel_least_squares, the default):
 #                                     step_profile of the model, the normal matrix, the steps and
@@ -120,8 +121,9 @@ if [ "$PART" = rows ]; then
 fi
 if [ "$PART" = knobs ]; then
   profile 110 1 4000 -- "${PARTS[@]}"
-  best_of 70 "w4:--kernel-warps 4" "w4_norefine:--kernel-warps 4 --no-kernel-refine" \
-    "w2:--kernel-warps 2" "w2_norefine:--kernel-warps 2 --no-kernel-refine"
+  K=${2:-}  # arguments for every variant (e.g. --kernel-stored-blocks, after rowsq chose it)
+  best_of 70 "w4:--kernel-warps 4 $K" "w4_norefine:--kernel-warps 4 --no-kernel-refine $K" \
+    "w2:--kernel-warps 2 $K" "w2_norefine:--kernel-warps 2 --no-kernel-refine $K"
   bt 110 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
 fi
