@@ -2,18 +2,21 @@
 
     pip install triton   # not a project dependency; only this check needs it
     python -m benchmarks.kernel_compile [--blocks 51] [--block-size 18] [--rhs 1] [--arch 90]
-        [--num-warps 4] [--no-refine]
+        [--num-warps 4] [--no-refine] [--least-squares]
 
 Lowers the Pallas kernel to Triton IR with jax (as ``jax.export`` for CUDA does), compiles that
 IR with the installed Triton to a cubin for ``sm_<arch>``, and prints the compile time and the
 kernel's registers, stack and local memory (``cuobjdump -res-usage``): whether the kernel
-compiles at all, how long the GPU machine will spend on it, and whether it spills. (jax's own
+compiles at all, how long the GPU machine will spend on it, and whether it spills; and the
+warp-instructions one problem issues (:func:`issue_count`, from the SASS with the loops' trip
+counts), a proxy for the kernel's cost where no GPU can time it. (jax's own
 Triton, which compiles the kernel on the GPU machine, may be another version.)
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import contextlib
 import functools
 import io
@@ -27,10 +30,11 @@ import jax
 import jax.numpy as jnp
 
 
-def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
+def triton_ir(n, b, m, B=64, refine=True, least_squares=False, warps=None):
     """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped);
     ``least_squares``: the kernel that forms the blocks from J's rows (6 node rows, 12
-    interval rows, as the solver's trapezoidal model)."""
+    interval rows, as the solver's trapezoidal model); ``warps``: a program's
+    warps (None: ``banded_kernel.NUM_WARPS``)."""
     from jax.experimental import pallas as pl
 
     from jaxdetumble import banded_kernel
@@ -40,12 +44,13 @@ def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
     def debug_call(*a, **k):
         return orig(*a, **{**k, "debug": True})
 
+    options = banded_kernel.KernelOptions(warps or banded_kernel.NUM_WARPS, refine)
     if least_squares:
-        fn = functools.partial(banded_kernel.kernel_least_squares_solve, interpret=False, refine=refine)
+        fn = functools.partial(banded_kernel.kernel_least_squares_solve, interpret=False, options=options)
         args = (jnp.ones((B, n, 6, b)), jnp.ones((B, n - 1, 12, b)), jnp.ones((B, n - 1, 12, b)),
                 jnp.ones((B, n, b)), jnp.ones((B, n, b, m)))
     else:
-        fn = functools.partial(banded_kernel.kernel_solve, interpret=False, refine=refine)
+        fn = functools.partial(banded_kernel.kernel_solve, interpret=False, options=options)
         args = (jnp.ones((B, n, b, b)), jnp.zeros((B, n - 1, b, b)), jnp.ones((B, n, b, m)))
     out = io.StringIO()
     pl.pallas_call = debug_call
@@ -69,6 +74,26 @@ def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
     return re.sub(r"#loc\d*", "", s) + "\n"
 
 
+def issue_count(sass, n, b):
+    """The instructions a thread issues for one problem, by opcode, from the kernel's SASS
+    (``cuobjdump -sass``): each backward branch closes a loop; a loop inside another is the
+    column loop (``b`` trips), one at the top level a pass over the ``n`` blocks. A proxy for a
+    program's issue slots (times its warps: warp-instructions a problem), not a timing: it
+    ignores latency, occupancy and memory."""
+    code = [(int(a, 16), op) for a, op in re.findall(r"/\*([0-9a-f]{4,})\*/\s+([^;]*);", sass)]
+    loops = [(int(t, 16), a) for a, op in code
+             for t in re.findall(r"BRA (?:`\(\.L_x_\d+\) )?0x([0-9a-f]+)", op) if int(t, 16) <= a]
+    trips = lambda a: functools.reduce(
+        lambda t, loop: t * ((b if any(o[0] < loop[0] and loop[1] < o[1] for o in loops) else n)
+                             if loop[0] <= a <= loop[1] else 1), loops, 1)
+    weight = [(trips(a), re.sub(r"^@!?U?P\w+\s+", "", op).split()[0].split(".")[0])
+              for a, op in code if not op.strip().startswith(("NOP", "EXIT"))]
+    counts = collections.Counter()
+    for t, op in weight:
+        counts[op] += t
+    return counts
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--blocks", type=int, default=51)
@@ -87,7 +112,7 @@ def main(argv=None):
     from jaxdetumble import banded_kernel
 
     text = triton_ir(args.blocks, args.block_size, args.rhs, refine=not args.no_refine,
-                     least_squares=args.least_squares)
+                     least_squares=args.least_squares, warps=args.num_warps)
     warps = args.num_warps or banded_kernel.NUM_WARPS
     with tempfile.TemporaryDirectory() as d:
         src = os.path.join(d, "kernel.ttir")
@@ -101,10 +126,17 @@ def main(argv=None):
         tool = os.path.join(os.path.dirname(triton.__file__), "backends", "nvidia", "bin", "cuobjdump")
         usage = subprocess.run([tool, "-res-usage", cubin], capture_output=True, text=True).stdout
         barriers = kernel.asm["ptx"].count("bar.sync")
+        sass = subprocess.run([tool, "-sass", cubin], capture_output=True, text=True).stdout
     res = re.search(r"REG:\d+ STACK:\d+ SHARED:\d+ LOCAL:\d+", usage)
+    counts = issue_count(sass, args.blocks, args.block_size)
+    issued, synced = sum(counts.values()), counts["BAR"]
+    fp64 = sum(v for k, v in counts.items() if k in ("DADD", "DMUL", "DFMA"))
     print(f"triton {triton.__version__}, sm_{args.arch}, blocks {args.blocks} of {args.block_size}, "
           f"{args.rhs} right-hand side(s), {warps} warps{', no refinement' if args.no_refine else ''}{', least squares' if args.least_squares else ''}: IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
-          f"{res.group(0) if res else usage.strip()}, {barriers} bar.sync in the PTX")
+          f"{res.group(0) if res else usage.strip()}, {barriers} bar.sync in the PTX; a problem issues "
+          f"{issued * warps / 1e6:.2f} M warp-instructions ({issued / 1e3:.0f} k a thread, {synced} barriers, "
+          f"{counts['SHFL'] * warps / 1e3:.0f} k shuffles, {fp64 * warps / 1e3:.0f} k fp64 and "
+          f"{counts['DMMA'] * warps / 1e3:.0f} k DMMA warp-instructions)")
 
 
 if __name__ == "__main__":

@@ -132,9 +132,10 @@ def main(argv=None):
     else:
         from jaxdetumble import banded_kernel
 
-        for label, kw in (("2 warps", dict(num_warps=2)), ("8 warps", dict(num_warps=8)),
+        for label, kw in (("1 warp", dict(warps=1)), ("2 warps", dict(warps=2)), ("8 warps", dict(warps=8)),
                           ("no refinement", dict(refine=False))):
-            f = jax.jit(functools.partial(banded_kernel.kernel_solve, interpret=False, **kw))
+            f = jax.jit(functools.partial(banded_kernel.kernel_solve, interpret=False,
+                                          options=banded_kernel.KernelOptions(**kw)))
             variants.add(f"fused kernel Cholesky + solve, {label}")
             parts[f"fused kernel Cholesky + solve, {label}"] = (
                 lambda D, O, r, f=f: f(D, O, r[..., None])[..., 0], None)

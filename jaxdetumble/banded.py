@@ -219,7 +219,7 @@ class LeastSquares:
         return D, gram(self.A, self.B)
 
 
-def least_squares_solve_many(H: LeastSquares, R, method="scan", num_warps=None, refine=True):
+def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None):
     """:func:`solve_many` for a :class:`LeastSquares` matrix: with ``"fused"`` (``"auto"`` on a
     GPU) the kernel forms the blocks in registers from J's rows
     (:func:`jaxdetumble.banded_kernel.kernel_least_squares_solve`), else the blocks are formed
@@ -227,8 +227,8 @@ def least_squares_solve_many(H: LeastSquares, R, method="scan", num_warps=None, 
     if resolve_method(method) == "fused":
         from jaxdetumble.banded_kernel import fused_solver
 
-        return fused_solver(num_warps, refine, least_squares=True)(H.G, H.A, H.B, H.d, R)
-    return solve_many(*H.blocks(), R, method, num_warps, refine)
+        return fused_solver(kernel, least_squares=True)(H.G, H.A, H.B, H.d, R)
+    return solve_many(*H.blocks(), R, method, kernel)
 
 
 def resolve_method(method):
@@ -241,16 +241,15 @@ def resolve_method(method):
     return method
 
 
-def solve_many(D, O, R, method="scan", num_warps=None, refine=True):
+def solve_many(D, O, R, method="scan", kernel=None):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
     cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
     vector-lane axis (``"lanes"``: :func:`lane_solve`), or the same as one fused GPU kernel
     (``"fused"``: :mod:`jaxdetumble.banded_kernel`; the scan where there is no NVIDIA GPU);
     ``"auto"``: ``"fused"`` where a GPU is JAX's default backend, else ``"scan"`` (H100,
     2026-12-15: the fused kernel's step for one problem 1.28 against 7.41 ms, the B = 10,000
-    queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``num_warps``: the fused
-    kernel's warps a program (None: ``banded_kernel.NUM_WARPS``); ``refine``: its step of
-    iterative refinement (the kernel only)."""
+    queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``kernel``: the fused kernel's
+    variant (``banded_kernel.KernelOptions``; None: the defaults)."""
     method = resolve_method(method)
     if method == "cyclic":
         return cyclic_solve(D, O, R)
@@ -259,17 +258,17 @@ def solve_many(D, O, R, method="scan", num_warps=None, refine=True):
     if method == "fused":
         from jaxdetumble.banded_kernel import fused_solver
 
-        return fused_solver(num_warps, refine)(D, O, R)
+        return fused_solver(kernel)(D, O, R)
     return cho_solve(cholesky(D, O), R)
 
 
-def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None, refine=True):
+def bordered_solve(D, O, e, c, r, r_g, method="scan", kernel=None):
     """Solve [[H, e], [e^T, c]] [x; x_g] = [r; r_g] by a Schur complement on the scalar x_g.
 
     ``e``: (n, b) border, ``c``: corner scalar; ``D`` may be a :class:`LeastSquares` matrix
     (``O`` None). Returns (x (n, b), x_g scalar, ok flag).
     """
-    both = _solve_many(D, O, jnp.stack([r, e], axis=-1), method, num_warps, refine)
+    both = _solve_many(D, O, jnp.stack([r, e], axis=-1), method, kernel)
     y, z = both[..., 0], both[..., 1]
     schur = c - jnp.vdot(e, z)
     x_g = (r_g - jnp.vdot(e, y)) / schur
@@ -278,10 +277,10 @@ def bordered_solve(D, O, e, c, r, r_g, method="scan", num_warps=None, refine=Tru
     return x, x_g, ok
 
 
-def solve(D, O, r, method="scan", num_warps=None, refine=True):
+def solve(D, O, r, method="scan", kernel=None):
     """Solve H x = r; returns (x, ok) with ok False where the factorisation failed (``D`` may
     be a :class:`LeastSquares` matrix, ``O`` None)."""
-    x = _solve_many(D, O, r[..., None], method, num_warps, refine)[..., 0]
+    x = _solve_many(D, O, r[..., None], method, kernel)[..., 0]
     return x, jnp.all(jnp.isfinite(x))
 
 

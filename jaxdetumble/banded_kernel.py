@@ -39,6 +39,7 @@ stay in their own problem.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -47,6 +48,22 @@ from jax import lax
 
 TILE = 32  # the register tile of one block: blocks up to 32 x 32
 NUM_WARPS = 4  # a program's warps (128 registers a thread at 4: 4 programs an H100 SM)
+WARPS = (1, 2, 4, 8)
+
+
+@dataclasses.dataclass(frozen=True)
+class KernelOptions:
+    """The fused kernel's variant (static: one compiled kernel each): ``warps``, a program's
+    warps; ``refine``, the step of iterative refinement."""
+
+    warps: int = NUM_WARPS
+    refine: bool = True
+
+    def __post_init__(self):
+        if self.warps not in WARPS:
+            raise ValueError(f"warps={self.warps!r} must be one of {WARPS}")
+        if not isinstance(self.refine, bool):
+            raise ValueError(f"refine={self.refine!r} must be True or False")
 
 
 def _matvec(A, v, trans=False):
@@ -91,7 +108,7 @@ def _scatter(ref, k, tile, interpret):
 
 def _columns(m):
     """The register tile's columns for m right sides: a power of two, at least 2."""
-    return max(2, 1 << (m - 1).bit_length())
+    return 1 << (m - 1).bit_length()
 
 
 class _StoredBlocks:
@@ -192,6 +209,7 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
     def forward(k, carry):
         M, y_prev = carry
         S = src.diagonal(k) + pad_eye - _matmul(M, M.T)
+        t = load_v(R_ref, k) - _matvec(M, y_prev)  # before the loop: M is not live across it
 
         def column(j, c):  # L's column j from the reduced S; W <- E_j^-1 W
             S, W = c
@@ -206,7 +224,7 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
         store(W_ref, k, W)
         M_next = _matmul(W, src.coupling(k)).T
         store(M_ref, k + 1, M_next)
-        y = _matvec(W, load_v(R_ref, k) - _matvec(M, y_prev))
+        y = _matvec(W, t)
         store(Y_ref, k, y)
         return M_next, y
 
@@ -242,28 +260,28 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
     backward(True)
 
 
-def kernel_solve(D, O, R, interpret=None, *, num_warps=NUM_WARPS, refine=True):
+def kernel_solve(D, O, R, interpret=None, options=KernelOptions()):
     """Solve H X = R for a batch: D (B, n, b, b), O (B, n - 1, b, b), R (B, n, b, m) -> X.
 
     ``interpret=None`` (the default): the Triton kernel where the computation runs on an NVIDIA
     GPU, the scan solve of :mod:`jaxdetumble.banded` elsewhere (chosen when lowering, by
     ``lax.platform_dependent``) and for blocks larger than ``TILE``; ``True``: the kernel in
-    Pallas's interpreter (tests); ``False``: the Triton kernel. ``num_warps`` (a program's warps)
-    and ``refine`` (the step of iterative refinement) are for benchmarks/step_profile.py."""
+    Pallas's interpreter (tests); ``False``: the Triton kernel. ``options``: the variant
+    (:class:`KernelOptions`)."""
     b = D.shape[-1]
 
     def prepare(D, O, R):  # n = 1: one zero coupling block, so that O has a block to point at
         return D, (O if O.shape[1] else jnp.zeros(D.shape[:1] + (1, b, b), D.dtype)), R
 
-    return _dispatch(_StoredBlocks, prepare, (D, O, R), interpret, num_warps, refine,
-                     fits=b <= TILE, default=_scan_solve)
+    return _dispatch(_StoredBlocks, prepare, (D, O, R), interpret, options, fits=b <= TILE,
+                     default=_scan_solve)
 
 
-def kernel_least_squares_solve(G, A, B, d, R, interpret=None, *, num_warps=NUM_WARPS, refine=True):
+def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOptions()):
     """Solve ``(J^T J + diag(d)) X = R`` for a batch of :class:`jaxdetumble.banded.LeastSquares`
     matrices (G (Bt, n, g, b), A and B (Bt, n - 1, c, b), d (Bt, n, b), R (Bt, n, b, m)), the
     blocks formed inside the kernel (:class:`_LeastSquaresBlocks`), never in global memory.
-    ``interpret`` as for :func:`kernel_solve`; where the kernel does not run (or J's rows do not
+    ``interpret`` and ``options`` as for :func:`kernel_solve`; where the kernel does not run (or J's rows do not
     fit a tile, g + 2 c > TILE) the blocks are formed and solved by the scan."""
     g, b, c = G.shape[-2], G.shape[-1], A.shape[-2]
 
@@ -277,18 +295,17 @@ def kernel_least_squares_solve(G, A, B, d, R, interpret=None, *, num_warps=NUM_W
         return _scan_solve(*jax.vmap(lambda *f: LeastSquares(*f).blocks())(G, A, B, d), R)
 
     return _dispatch(functools.partial(_LeastSquaresBlocks, g=g, c=c), prepare, (G, A, B, d, R),
-                     interpret, num_warps, refine, fits=(b <= TILE) & (g + 2 * c <= TILE), default=default)
+                     interpret, options, fits=(b <= TILE) & (g + 2 * c <= TILE), default=default)
 
 
-def _dispatch(source, prepare, args, interpret, num_warps, refine, *, fits, default):
+def _dispatch(source, prepare, args, interpret, options, *, fits, default):
     """``default(*args)`` where the kernel does not run, else the kernel with the block
     ``source`` on ``prepare(*args)`` (the arrays its refs see)."""
     if not fits or args[-1].shape[-1] > TILE:
         return default(*args)
 
     def kernel(*args):
-        return _pallas_solve(source, *prepare(*args), interpret=bool(interpret), num_warps=num_warps,
-                             refine=refine)
+        return _pallas_solve(source, *prepare(*args), interpret=bool(interpret), options=options)
 
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
@@ -303,7 +320,7 @@ def _scan_solve(D, O, R):
     return jax.vmap(solve_many)(D, O, R)
 
 
-def _pallas_solve(source, *args, interpret, num_warps=NUM_WARPS, refine=True):
+def _pallas_solve(source, *args, interpret, options):
     """The kernel over the batch, one program a problem, the arrays as they are (the kernel
     pads the blocks in registers)."""
     from jax.experimental import pallas as pl
@@ -316,11 +333,11 @@ def _pallas_solve(source, *args, interpret, num_warps=NUM_WARPS, refine=True):
     if not interpret:
         from jax.experimental.pallas import triton as plt
 
-        kwargs["compiler_params"] = plt.CompilerParams(num_warps=num_warps, num_stages=1)
+        kwargs["compiler_params"] = plt.CompilerParams(num_warps=options.warps, num_stages=1)
         barrier = plt.debug_barrier  # __syncthreads: the program's threads see each other's stores
     shapes = ((n, b, m), (n, b, m), (n, b, b), (n + 1, b, b))
     X, _, _, _ = pl.pallas_call(
-        functools.partial(_kernel, n=n, b=b, source=source, refine=refine, barrier=barrier,
+        functools.partial(_kernel, n=n, b=b, source=source, refine=options.refine, barrier=barrier,
                           interpret=interpret),
         out_shape=tuple(out(*s) for s in shapes),
         grid=(B,),
@@ -331,38 +348,31 @@ def _pallas_solve(source, *args, interpret, num_warps=NUM_WARPS, refine=True):
     return X
 
 
-WARPS = (1, 2, 4, 8)
-
-
-def fused_solver(num_warps=None, refine=True, least_squares=False):
+def fused_solver(options=None, least_squares=False):
     """``"fused"``: ``solve(D, O, R)``, H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by
-    the fused kernel with ``num_warps`` warps a program (None: :data:`NUM_WARPS`) and, with
-    ``refine``, its step of iterative refinement; ``least_squares``: ``solve(G, A, B, d, R)``
-    for ``H = J^T J + diag(d)`` (:func:`kernel_least_squares_solve`). Under ``vmap`` one
-    program a problem (one problem alone is a batch of one). (H200, B = 4000: the solve
-    4.54 us a problem with 2 warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
-    warps = NUM_WARPS if num_warps is None else num_warps
-    if warps not in WARPS:
-        raise ValueError(f"num_warps={num_warps!r} must be one of {WARPS}")
-    return _fused_solver(warps, bool(refine), bool(least_squares))
+    the fused kernel in the variant ``options`` (:class:`KernelOptions`; None: the defaults);
+    ``least_squares``: ``solve(G, A, B, d, R)`` for ``H = J^T J + diag(d)``
+    (:func:`kernel_least_squares_solve`). Under ``vmap`` one program a problem (one problem
+    alone is a batch of one). (H200, B = 4000: the solve 4.54 us a problem with 2 warps against
+    5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
+    return _fused_solver(KernelOptions() if options is None else options, bool(least_squares))
 
 
 @functools.cache
-def _fused_solver(warps, refine, least_squares):
+def _fused_solver(options, least_squares):
     """One solve function per variant (so that jit caches see the same function)."""
-    kw = dict(num_warps=warps, refine=refine)
 
-    def batched(*args, **options):  # looked up when traced (tests put the interpreter in)
-        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, **options)
+    def batched(*args):  # looked up when traced (tests put the interpreter in)
+        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, options=options)
 
     @jax.custom_batching.custom_vmap
     def solve(*args):
-        return batched(*(a[None] for a in args), **kw)[0]
+        return batched(*(a[None] for a in args))[0]
 
     @solve.def_vmap
     def _vmap(axis_size, in_batched, *args):
         full = lambda a, batched: a if batched else jnp.broadcast_to(a, (axis_size,) + a.shape)
-        return batched(*(full(a, bt) for a, bt in zip(args, in_batched)), **kw), True
+        return batched(*(full(a, bt) for a, bt in zip(args, in_batched))), True
 
     return solve
 

@@ -127,6 +127,11 @@ class SolverOptions:
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be positive")
 
+    @property
+    def kernel(self) -> banded_kernel.KernelOptions:
+        """The fused kernel's variant (``kernel_warps``, ``kernel_refine``)."""
+        return banded_kernel.KernelOptions(self.kernel_warps, self.kernel_refine)
+
     def iteration_limit(self, free_time: bool) -> int:
         """``max_iterations``, or its default for a fixed (500) or free (2000) T."""
         if self.max_iterations is not None:
@@ -370,9 +375,9 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
         bgT = gT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
         dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
-                                           opts.linear_solver, opts.kernel_warps, opts.kernel_refine)
+                                           opts.linear_solver, opts.kernel)
     else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel_warps, opts.kernel_refine)
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel)
         dT, bgT = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z)
     dZ = jnp.where(ok, dZ, 0.0)
     dT = jnp.where(ok, dT, 0.0)

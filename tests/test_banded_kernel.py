@@ -115,6 +115,45 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     assert "tensor<40x50x18x18xf64>" not in set(re.findall(r"tensor<[0-9x]+xf64>", text))
 
 
+def test_one_right_hand_side_is_one_column_of_registers():
+    """The kernel's vector tiles are as wide as the right-hand sides (a power of two): one
+    column for the fixed-T solve, not two (in the Triton IR, lowered without a GPU; a width
+    of two cost a fifth of the kernel's shuffles, benchmarks/RESULTS.md, session 14)."""
+    from benchmarks.kernel_compile import triton_ir
+
+    one, two = triton_ir(3, 18, 1, B=2), triton_ir(3, 18, 2, B=2)
+    assert "tensor<32x1xf64" in one and "tensor<32x2xf64" not in one
+    assert "tensor<32x2xf64" in two
+
+
+def test_kernel_options_are_checked():
+    """A bad kernel variant is refused by name, in KernelOptions and in SolverOptions."""
+    assert solver.SolverOptions(kernel_warps=2, kernel_refine=False).kernel == banded_kernel.KernelOptions(2, False)
+    for kw, name in ((dict(warps=3), "warps"), (dict(refine=1), "refine")):
+        with pytest.raises(ValueError, match=name):
+            banded_kernel.KernelOptions(**kw)
+
+
+def test_issue_count_weights_loops_by_their_trips():
+    """benchmarks/kernel_compile.py's proxy: an instruction in a pass over the blocks counts n
+    times, one in the column loop inside it n b times, one outside the loops once."""
+    from benchmarks.kernel_compile import issue_count
+
+    sass = """
+        /*0000*/                   MOV R1, c[0x0][0x28] ;
+        /*0010*/                   DADD R2, R4, R6 ;
+        /*0020*/                   SHFL.BFLY PT, R3, R2, 0x1, 0x1f ;
+        /*0030*/                   DFMA R2, R4, R6, R8 ;
+        /*0040*/               @P0 BRA 0x20 ;
+        /*0050*/                   BAR.SYNC.DEFER_BLOCKING 0x0 ;
+        /*0060*/              @!P1 BRA 0x10 ;
+        /*0070*/                   EXIT ;
+    """
+    counts = issue_count(sass, n=5, b=3)
+    # pass 0x10-0x60 (5 trips) holds the column loop 0x20-0x40 (3 trips each)
+    assert counts == {"MOV": 1, "DADD": 5, "SHFL": 15, "DFMA": 15, "BRA": 15 + 5, "BAR": 5}
+
+
 @pytest.mark.parametrize("refine, barriers", [(True, 3), (False, 1)])
 def test_a_barrier_between_the_kernels_passes(refine, barriers):
     """Each pass reads global memory the pass before wrote, possibly from another thread of the
@@ -156,7 +195,7 @@ def test_kernel_refine_reaches_the_kernel(monkeypatch):
 
     def recorded(kernel):
         def run(*a, **kw):
-            seen.append(kw.get("refine"))
+            seen.append(kw["options"].refine)
             return kernel(*a, **{**kw, "interpret": True})
         return run
 
@@ -221,7 +260,7 @@ def test_kernel_on_the_solvers_normal_matrix():
     assert np.abs(x - ref).max() / np.abs(ref).max() < 10 * eps_cond
     # refine=False (a step_profile variant): the inverse factors alone, a larger backward error
     x1 = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True,
-                                               refine=False)[0]).reshape(-1)
+                                               options=banded_kernel.KernelOptions(refine=False))[0]).reshape(-1)
     assert 10 * backward(x) < backward(x1) < 1e-12
 
 
