@@ -25,8 +25,8 @@
 #                                     one memory-sized chunk with 2 (about 5 minutes)
 #   bash benchmarks/gpu_run.sh knobs  where the step's time goes (step_profile of the model, the
 #                                     normal matrix, the step and the kernel at B = 1, 4000),
-#                                     then the fused queue at B = 10,000 with 4 and 2 warps, each
-#                                     with and without the kernel's refinement
+#                                     then the fused queue at B = 10,000 with 2 (the default), 4
+#                                     and 1 warps, and 2 without the kernel's refinement
 #                                     (SolverOptions.kernel_warps, kernel_refine), then
 #                                     B = 100,000 in one memory-sized chunk with the fastest
 #                                     (about 6 minutes); `knobs ARGS` adds ARGS to every
@@ -122,8 +122,8 @@ fi
 if [ "$PART" = knobs ]; then
   profile 110 1 4000 -- "${PARTS[@]}"
   K=${2:-}  # arguments for every variant (e.g. --kernel-stored-blocks, after rowsq chose it)
-  best_of 70 "w4:--kernel-warps 4 $K" "w4_norefine:--kernel-warps 4 --no-kernel-refine $K" \
-    "w2:--kernel-warps 2 $K" "w2_norefine:--kernel-warps 2 --no-kernel-refine $K"
+  best_of 70 "w2:--kernel-warps 2 $K" "w4:--kernel-warps 4 $K" "w1:--kernel-warps 1 $K" \
+    "w2_norefine:--kernel-warps 2 --no-kernel-refine $K"
   bt 110 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
 fi

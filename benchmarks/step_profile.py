@@ -132,7 +132,7 @@ def main(argv=None):
     else:
         from jaxdetumble import banded_kernel
 
-        for label, kw in (("1 warp", dict(warps=1)), ("2 warps", dict(warps=2)), ("8 warps", dict(warps=8)),
+        for label, kw in (("1 warp", dict(warps=1)), ("4 warps", dict(warps=4)), ("8 warps", dict(warps=8)),
                           ("no refinement", dict(refine=False))):
             f = jax.jit(functools.partial(banded_kernel.kernel_solve, interpret=False,
                                           options=banded_kernel.KernelOptions(**kw)))

@@ -7,11 +7,12 @@ inverse factors ``W_k = L_k^-1``,
     S_k = D_k - M_k M_k^T,  L_k L_k^T = S_k,  M_{k+1} = O_k^T W_k^T  (M_k = L[k, k-1]),
     y_k = W_k (r_k - M_k y_{k-1}),  x_k = W_k^T (y_k - M_{k+1}^T x_{k+1}),
 
-as one Pallas kernel in which one program (4 warps) solves one problem:
+as one Pallas kernel in which one program (2 warps) solves one problem:
 
 - every block is a 32 x 32 register tile (the 18 x 18 blocks padded with an identity), so the
   products ``M M^T`` and ``W O`` are matrix products (fp64 tensor-core MMA on the H100/H200);
-  in global memory the blocks are unpadded (masked gathers and scatters, :func:`_gather`);
+  in global memory the blocks are unpadded (masked gathers and scatters, :func:`_gather`),
+  and a vector tile is as wide as the right-hand sides (one column for one);
 - the blocks come from one of two sources: as stored (:class:`_StoredBlocks`,
   :func:`kernel_solve`), or formed in registers from the rows of a block-bidiagonal J for
   ``H = J^T J + diag(d)`` (:class:`_LeastSquaresBlocks`, :func:`kernel_least_squares_solve`:
@@ -29,9 +30,11 @@ a few library kernels for each of its ``3 n`` dependent steps (on the H100 at B 
 solve is 4.6 of an 8.1 us step per problem; benchmarks/RESULTS.md). The first kernel (session 9:
 one GPU thread a problem, 32 problems a warp) was correct but latency-bound: 25 ms a solve, slower
 than the scan at B = 1 and 4000. On an NVIDIA GPU the kernel is compiled by Triton
-(``benchmarks/kernel_compile.py`` compiles it without a GPU: about 3 s; 128 registers with
-stored blocks, 220 from J's rows, at 4 warps); elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the
-kernel in Pallas's interpreter.
+(``benchmarks/kernel_compile.py`` compiles it without a GPU, about 3 s, and counts what a problem
+issues: at 2 warps with one right-hand side 204 registers and 0.90 M warp-instructions with
+stored blocks, 238 and 0.95 M from J's rows; at 4 warps 128 / 168 registers and 1.42 / 1.41 M);
+elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the kernel
+in Pallas's interpreter.
 
 A failed factorisation (not positive definite) gives non-finite entries, as in ``banded``; they
 stay in their own problem.
@@ -47,7 +50,10 @@ import jax.numpy as jnp
 from jax import lax
 
 TILE = 32  # the register tile of one block: blocks up to 32 x 32
-NUM_WARPS = 4  # a program's warps (128 registers a thread at 4: 4 programs an H100 SM)
+# A program's warps. 2: 4 programs an SM (204-238 registers a thread), a third fewer
+# warp-instructions a problem than 4 (kernel_compile.py), 16 % faster than 4 at B = 4000 and 5 %
+# slower at B = 1 on the H200 (session 12, before this kernel's vectors were one column wide).
+NUM_WARPS = 2
 WARPS = (1, 2, 4, 8)
 
 

@@ -76,9 +76,10 @@ class SolverOptions:
     # against 1282 solved/s).
     linear_solver: str = "auto"
     # The fused kernel's warps a program (1, 2, 4 or 8; the kernel only): on the H200 its solve
-    # at B = 4000 takes 4.54 us a problem with 2 warps against 5.42 with 4, at B = 1 1.13 against
-    # 1.08 ms (benchmarks/RESULTS.md, session 12; the queue with 2 is unmeasured).
-    kernel_warps: int = 4
+    # at B = 4000 took 4.54 us a problem with 2 warps against 5.42 with 4, at B = 1 1.13 against
+    # 1.08 ms (benchmarks/RESULTS.md, session 12); with one right-hand side 2 warps issue 0.90 M
+    # warp-instructions a problem against 1.42 M (session 14, kernel_compile.py).
+    kernel_warps: int = banded_kernel.NUM_WARPS
     # The fused kernel's step of iterative refinement (the kernel only): its inverse factors
     # leave a backward error of ~2e-14 on the solver's badly conditioned normal matrix, the
     # refinement brings it to the scan's 4e-16 for a quarter of the solve's time (H200).
