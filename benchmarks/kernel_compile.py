@@ -2,7 +2,7 @@
 
     pip install triton   # not a project dependency; only this check needs it
     python -m benchmarks.kernel_compile [--blocks 51] [--block-size 18] [--rhs 1] [--arch 90]
-        [--num-warps 4] [--no-refine] [--least-squares]
+        [--num-warps 2] [--no-refine] [--least-squares]
 
 Lowers the Pallas kernel to Triton IR with jax (as ``jax.export`` for CUDA does), compiles that
 IR with the installed Triton to a cubin for ``sm_<arch>``, and prints the compile time and the
@@ -83,14 +83,18 @@ def issue_count(sass, n, b):
     code = [(int(a, 16), op) for a, op in re.findall(r"/\*([0-9a-f]{4,})\*/\s+([^;]*);", sass)]
     loops = [(int(t, 16), a) for a, op in code
              for t in re.findall(r"BRA (?:`\(\.L_x_\d+\) )?0x([0-9a-f]+)", op) if int(t, 16) <= a]
-    trips = lambda a: functools.reduce(
-        lambda t, loop: t * ((b if any(o[0] < loop[0] and loop[1] < o[1] for o in loops) else n)
-                             if loop[0] <= a <= loop[1] else 1), loops, 1)
-    weight = [(trips(a), re.sub(r"^@!?U?P\w+\s+", "", op).split()[0].split(".")[0])
-              for a, op in code if not op.strip().startswith(("NOP", "EXIT"))]
+
+    def trips(a):  # the product of the trip counts of the loops around address a
+        t = 1
+        for lo, hi in loops:
+            if lo <= a <= hi:
+                t *= b if any(o[0] < lo and hi < o[1] for o in loops) else n
+        return t
+
     counts = collections.Counter()
-    for t, op in weight:
-        counts[op] += t
+    for a, op in code:
+        if not op.strip().startswith(("NOP", "EXIT")):
+            counts[re.sub(r"^@!?U?P\w+\s+", "", op).split()[0].split(".")[0]] += trips(a)
     return counts
 
 

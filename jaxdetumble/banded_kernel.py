@@ -113,7 +113,8 @@ def _scatter(ref, k, tile, interpret):
 
 
 def _columns(m):
-    """The register tile's columns for m right sides: a power of two, at least 2."""
+    """The register tile's columns for m right sides: the power of two from m (one column for
+    one: a zero column cost a fifth of the kernel's shuffles, benchmarks/RESULTS.md)."""
     return 1 << (m - 1).bit_length()
 
 
@@ -287,8 +288,9 @@ def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOpti
     """Solve ``(J^T J + diag(d)) X = R`` for a batch of :class:`jaxdetumble.banded.LeastSquares`
     matrices (G (Bt, n, g, b), A and B (Bt, n - 1, c, b), d (Bt, n, b), R (Bt, n, b, m)), the
     blocks formed inside the kernel (:class:`_LeastSquaresBlocks`), never in global memory.
-    ``interpret`` and ``options`` as for :func:`kernel_solve`; where the kernel does not run (or J's rows do not
-    fit a tile, g + 2 c > TILE) the blocks are formed and solved by the scan."""
+    ``interpret`` and ``options`` as for :func:`kernel_solve`; where the kernel does not run
+    (or J's rows do not fit a tile, g + 2 c > TILE) the blocks are formed and solved by the
+    scan."""
     g, b, c = G.shape[-2], G.shape[-1], A.shape[-2]
 
     def prepare(G, A, B, d, R):  # F_k = [G_k; A_k; B_{k-1}], k = 0 .. n (F_n = 0: the look-ahead)
@@ -359,8 +361,8 @@ def fused_solver(options=None, least_squares=False):
     the fused kernel in the variant ``options`` (:class:`KernelOptions`; None: the defaults);
     ``least_squares``: ``solve(G, A, B, d, R)`` for ``H = J^T J + diag(d)``
     (:func:`kernel_least_squares_solve`). Under ``vmap`` one program a problem (one problem
-    alone is a batch of one). (H200, B = 4000: the solve 4.54 us a problem with 2 warps against
-    5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
+    alone is a batch of one). (H200, session 12, B = 4000: the solve 4.54 us a problem with 2
+    warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
     return _fused_solver(KernelOptions() if options is None else options, bool(least_squares))
 
 
