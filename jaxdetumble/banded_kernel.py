@@ -73,7 +73,16 @@ class KernelOptions:
 
 
 def _matvec(A, v, trans=False):
-    """``A v`` (``A^T v``) for a narrow ``v`` (TILE, m), as a broadcast product and a sum."""
+    """``A v`` (``A^T v``) for a narrow ``v`` (TILE, m), as a broadcast product and a sum; a
+    few columns one at a time (m = 2, the free-T solve: a tenth fewer warp-instructions, no
+    spill; benchmarks/RESULTS.md, session 14)."""
+    if 1 < v.shape[1] <= 4:  # column by column
+        col = lax.broadcasted_iota(jnp.int32, v.shape, 1)
+        out = jnp.zeros(v.shape, v.dtype)
+        for c in range(v.shape[1]):
+            vc = jnp.sum(jnp.where(col == c, v, 0.0), axis=1, keepdims=True)
+            out = jnp.where(col == c, _matvec(A, vc, trans), out)
+        return out
     if trans:
         return jnp.sum(A[:, :, None] * v[:, None, :], axis=0)
     return jnp.sum(A[:, :, None] * v[None, :, :], axis=1)

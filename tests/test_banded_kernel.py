@@ -118,12 +118,15 @@ def test_lowers_to_one_triton_kernel_for_cuda():
 def test_one_right_hand_side_is_one_column_of_registers():
     """The kernel's vector tiles are as wide as the right-hand sides (a power of two): one
     column for the fixed-T solve, not two (in the Triton IR, lowered without a GPU; a width
-    of two cost a fifth of the kernel's shuffles, benchmarks/RESULTS.md, session 14)."""
+    of two cost a fifth of the kernel's shuffles, benchmarks/RESULTS.md, session 14); two
+    right-hand sides are multiplied one column at a time."""
     from benchmarks.kernel_compile import triton_ir
 
     one, two = triton_ir(3, 18, 1, B=2), triton_ir(3, 18, 2, B=2)
     assert "tensor<32x1xf64" in one and "tensor<32x2xf64" not in one
-    assert "tensor<32x2xf64" in two
+    # two (the free-T solve): products column by column, no (32, 32, 2) broadcast
+    assert "tensor<32x2xf64" in two and "tensor<32x32x2xf64" not in two
+    assert "tensor<32x32x1xf64" in two
 
 
 def test_kernel_options_are_checked():
