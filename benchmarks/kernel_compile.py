@@ -30,11 +30,11 @@ import jax
 import jax.numpy as jnp
 
 
-def triton_ir(n, b, m, B=64, refine=True, least_squares=False, warps=None):
+def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
     """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped);
     ``least_squares``: the kernel that forms the blocks from J's rows (6 node rows, 12
-    interval rows, as the solver's trapezoidal model); ``warps``: a program's
-    warps (None: ``banded_kernel.NUM_WARPS``)."""
+    interval rows, as the solver's trapezoidal model). The IR does not depend on the warps
+    (they are the compile's option)."""
     from jax.experimental import pallas as pl
 
     from jaxdetumble import banded_kernel
@@ -44,7 +44,7 @@ def triton_ir(n, b, m, B=64, refine=True, least_squares=False, warps=None):
     def debug_call(*a, **k):
         return orig(*a, **{**k, "debug": True})
 
-    options = banded_kernel.KernelOptions(warps or banded_kernel.NUM_WARPS, refine)
+    options = banded_kernel.KernelOptions(refine=refine)
     if least_squares:
         fn = functools.partial(banded_kernel.kernel_least_squares_solve, interpret=False, options=options)
         args = (jnp.ones((B, n, 6, b)), jnp.ones((B, n - 1, 12, b)), jnp.ones((B, n - 1, 12, b)),
@@ -116,7 +116,7 @@ def main(argv=None):
     from jaxdetumble import banded_kernel
 
     text = triton_ir(args.blocks, args.block_size, args.rhs, refine=not args.no_refine,
-                     least_squares=args.least_squares, warps=args.num_warps)
+                     least_squares=args.least_squares)
     warps = args.num_warps or banded_kernel.NUM_WARPS
     with tempfile.TemporaryDirectory() as d:
         src = os.path.join(d, "kernel.ttir")
