@@ -65,9 +65,11 @@ def _parse(argv):
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
                     help="SolverOptions.hessian (default: SolverOptions' default)")
     ap.add_argument("--kernel-warps", type=int, default=None, choices=(1, 2, 4, 8),
-                    help="SolverOptions.kernel_warps: the fused kernel's warps a program (default 4)")
-    ap.add_argument("--no-kernel-refine", action="store_true",
-                    help="SolverOptions.kernel_refine=False: the fused kernel without refinement")
+                    help="SolverOptions.kernel_warps: the fused kernel's warps a program "
+                         "(default: SolverOptions' default, banded_kernel.NUM_WARPS)")
+    ap.add_argument("--kernel-refine", action="store_true",
+                    help="SolverOptions.kernel_refine=True: the fused kernel with its step of "
+                         "iterative refinement (off by default)")
     ap.add_argument("--kernel-stored-blocks", action="store_true",
                     help="SolverOptions.kernel_least_squares=False: the blocks formed by XLA and stored")
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
@@ -130,7 +132,7 @@ def measure_ceilings(jax, jnp, device):
 def _options(jaxdetumble, args):
     chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver),
                                 ("kernel_warps", args.kernel_warps),
-                                ("kernel_refine", False if args.no_kernel_refine else None),
+                                ("kernel_refine", True if args.kernel_refine else None),
                                 ("kernel_least_squares", False if args.kernel_stored_blocks else None))
               if v is not None}
     return jaxdetumble.SolverOptions(**chosen)

@@ -11,8 +11,8 @@
 #   bash benchmarks/gpu_run.sh quick  the first three steps of part 1 (about 6.5 minutes)
 #   bash benchmarks/gpu_run.sh fused  the fused kernel (linear_solver="fused"), at most about 8.5
 #                                     minutes: step_profile of the solver step and the block
-#                                     solves at B = 1, 4000 (scan, fused, the kernel with 2 and
-#                                     8 warps and without refinement); the queue at B = 10,000
+#                                     solves at B = 1, 4000 (scan, fused, the kernel with 2, 4
+#                                     and 8 warps and with refinement); the queue at B = 10,000
 #                                     with the fused kernel (with the ceilings) and with the
 #                                     scan (and the scan with a host tail of 64), then at
 #                                     B = 100,000 (one memory-sized chunk) with
@@ -25,8 +25,8 @@
 #                                     one memory-sized chunk with 2 (about 5 minutes)
 #   bash benchmarks/gpu_run.sh knobs  where the step's time goes (step_profile of the model, the
 #                                     normal matrix, the step and the kernel at B = 1, 4000),
-#                                     then the fused queue at B = 10,000 with 2 (the default), 4
-#                                     and 1 warps, and 2 without the kernel's refinement
+#                                     then the fused queue at B = 10,000 with 1 (the default), 2
+#                                     and 4 warps, and 1 with the kernel's refinement
 #                                     (SolverOptions.kernel_warps, kernel_refine), then
 #                                     B = 100,000 in one memory-sized chunk with the fastest
 #                                     (about 6 minutes); `knobs ARGS` adds ARGS to every
@@ -35,7 +35,7 @@
 #                                     rows (SolverOptions.kernel_least_squares, the default):
 #                                     step_profile of the model, the normal matrix, the steps and
 #                                     the kernels at B = 1, 4000; the queue at B = 10,000 with it,
-#                                     with stored blocks, without refinement, and with the scan;
+#                                     with stored blocks, with refinement, and with the scan;
 #                                     B = 100,000 (one memory-sized chunk) with the fastest fused
 #                                     variant (about 7 minutes)
 #   bash benchmarks/gpu_run.sh rowsq  the same in about 4 minutes: step_profile at B = 4000 only,
@@ -114,7 +114,7 @@ if [ "$PART" = rowsq ]; then
 fi
 if [ "$PART" = rows ]; then
   profile 150 1 4000 -- "${PARTS[@]}"
-  best_of 75 "rows:" "stored:--kernel-stored-blocks" "rows_norefine:--no-kernel-refine"
+  best_of 75 "rows:" "stored:--kernel-stored-blocks" "rows_refine:--kernel-refine"
   bt 75 queue_scan queue --linear-solver scan --no-ceilings
   bt 120 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
@@ -122,8 +122,8 @@ fi
 if [ "$PART" = knobs ]; then
   profile 110 1 4000 -- "${PARTS[@]}"
   K=${2:-}  # arguments for every variant (e.g. --kernel-stored-blocks, after rowsq chose it)
-  best_of 70 "w2:--kernel-warps 2 $K" "w4:--kernel-warps 4 $K" "w1:--kernel-warps 1 $K" \
-    "w2_norefine:--kernel-warps 2 --no-kernel-refine $K"
+  best_of 70 "w1:--kernel-warps 1 $K" "w2:--kernel-warps 2 $K" "w4:--kernel-warps 4 $K" \
+    "w1_refine:--kernel-warps 1 --kernel-refine $K"
   bt 110 queue100k_best queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused $BEST --no-ceilings
   ls -la "$OUT"; exit 0
 fi

@@ -2,7 +2,7 @@
 
     pip install triton   # not a project dependency; only this check needs it
     python -m benchmarks.kernel_compile [--blocks 51] [--block-size 18] [--rhs 1] [--arch 90]
-        [--num-warps 2] [--no-refine] [--least-squares]
+        [--num-warps 2] [--refine] [--least-squares]
 
 Lowers the Pallas kernel to Triton IR with jax (as ``jax.export`` for CUDA does), compiles that
 IR with the installed Triton to a cubin for ``sm_<arch>``, and prints the compile time and the
@@ -30,11 +30,12 @@ import jax
 import jax.numpy as jnp
 
 
-def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
+def triton_ir(n, b, m, B=64, refine=None, least_squares=False):
     """The kernel's Triton IR as text (Pallas's ``debug`` output, locations stripped);
     ``least_squares``: the kernel that forms the blocks from J's rows (6 node rows, 12
-    interval rows, as the solver's trapezoidal model). The IR does not depend on the warps
-    (they are the compile's option)."""
+    interval rows, as the solver's trapezoidal model); ``refine``: with the step of iterative
+    refinement (default ``banded_kernel.REFINE``). The IR does not depend on the warps (they
+    are the compile's option)."""
     from jax.experimental import pallas as pl
 
     from jaxdetumble import banded_kernel
@@ -44,7 +45,7 @@ def triton_ir(n, b, m, B=64, refine=True, least_squares=False):
     def debug_call(*a, **k):
         return orig(*a, **{**k, "debug": True})
 
-    options = banded_kernel.KernelOptions(refine=refine)
+    options = banded_kernel.KernelOptions(refine=banded_kernel.REFINE if refine is None else refine)
     if least_squares:
         fn = functools.partial(banded_kernel.kernel_least_squares_solve, interpret=False, options=options)
         args = (jnp.ones((B, n, 6, b)), jnp.ones((B, n - 1, 12, b)), jnp.ones((B, n - 1, 12, b)),
@@ -105,7 +106,8 @@ def main(argv=None):
     ap.add_argument("--rhs", type=int, default=1)
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--num-warps", type=int, default=None, help="default banded_kernel.NUM_WARPS")
-    ap.add_argument("--no-refine", action="store_true", help="without the refinement step")
+    ap.add_argument("--refine", action="store_true",
+                    help="with the step of iterative refinement (default banded_kernel.REFINE: off)")
     ap.add_argument("--least-squares", action="store_true",
                     help="the kernel that forms the blocks from J's rows (the solver's, Gauss-Newton)")
     args = ap.parse_args(argv)
@@ -115,7 +117,7 @@ def main(argv=None):
 
     from jaxdetumble import banded_kernel
 
-    text = triton_ir(args.blocks, args.block_size, args.rhs, refine=not args.no_refine,
+    text = triton_ir(args.blocks, args.block_size, args.rhs, refine=args.refine or None,
                      least_squares=args.least_squares)
     warps = args.num_warps or banded_kernel.NUM_WARPS
     with tempfile.TemporaryDirectory() as d:
@@ -136,7 +138,7 @@ def main(argv=None):
     issued, synced = sum(counts.values()), counts["BAR"]
     fp64 = sum(v for k, v in counts.items() if k in ("DADD", "DMUL", "DFMA"))
     print(f"triton {triton.__version__}, sm_{args.arch}, blocks {args.blocks} of {args.block_size}, "
-          f"{args.rhs} right-hand side(s), {warps} warps{', no refinement' if args.no_refine else ''}{', least squares' if args.least_squares else ''}: IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
+          f"{args.rhs} right-hand side(s), {warps} warps{', with refinement' if args.refine else ''}{', least squares' if args.least_squares else ''}: IR {len(text) / 1e3:.0f} kB, compile {dt:.1f} s, "
           f"{res.group(0) if res else usage.strip()}, {barriers} bar.sync in the PTX; a problem issues "
           f"{issued * warps / 1e6:.2f} M warp-instructions ({issued / 1e3:.0f} k a thread, {synced} barriers, "
           f"{counts['SHFL'] * warps / 1e3:.0f} k shuffles, {fp64 * warps / 1e3:.0f} k fp64 and "

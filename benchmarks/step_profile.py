@@ -126,14 +126,14 @@ def main(argv=None):
         "fused kernel from J's rows (least squares) + solve": (
             lambda ls, r: banded.least_squares_solve_many(ls, r[..., None], "fused")[..., 0], (ls, r)),
     }
-    variants = set()  # the kernel's variants (GPU only): warps a program, no refinement
+    variants = set()  # the kernel's variants (GPU only): warps a program, refinement
     if args.device == "cpu":
         parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)
     else:
         from jaxdetumble import banded_kernel
 
-        for label, kw in (("1 warp", dict(warps=1)), ("4 warps", dict(warps=4)), ("8 warps", dict(warps=8)),
-                          ("no refinement", dict(refine=False))):
+        for label, kw in (("2 warps", dict(warps=2)), ("4 warps", dict(warps=4)), ("8 warps", dict(warps=8)),
+                          ("with refinement", dict(refine=True))):
             f = jax.jit(functools.partial(banded_kernel.kernel_solve, interpret=False,
                                           options=banded_kernel.KernelOptions(**kw)))
             variants.add(f"fused kernel Cholesky + solve, {label}")

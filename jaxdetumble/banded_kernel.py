@@ -7,7 +7,7 @@ inverse factors ``W_k = L_k^-1``,
     S_k = D_k - M_k M_k^T,  L_k L_k^T = S_k,  M_{k+1} = O_k^T W_k^T  (M_k = L[k, k-1]),
     y_k = W_k (r_k - M_k y_{k-1}),  x_k = W_k^T (y_k - M_{k+1}^T x_{k+1}),
 
-as one Pallas kernel in which one program (2 warps) solves one problem:
+as one Pallas kernel in which one program (one warp by default) solves one problem:
 
 - every block is a 32 x 32 register tile (the 18 x 18 blocks padded with an identity), so the
   products ``M M^T`` and ``W O`` are matrix products (fp64 tensor-core MMA on the H100/H200);
@@ -20,10 +20,11 @@ as one Pallas kernel in which one program (2 warps) solves one problem:
 - ``L_k`` and ``W_k`` come out of one loop of ``b`` rank-one updates: column ``j`` of the reduced
   ``S`` is column ``j`` of ``L`` over its root pivot, and ``W <- E_j^-1 W`` with
   ``E_j = I + (l_j - e_j) e_j^T`` (``L = E_0 E_1 ... E_{b-1}``), so no triangular solve is left;
-- ``W_k`` and ``M_{k+1}`` are written to global memory for the backward pass and for one step
-  of iterative refinement (the residual ``r - H x`` solved with the same factors), which brings
-  the backward error of the inverse factors (about 50 times the scan's, 2e-14 on the solver's
-  badly conditioned matrix) down to the scan's (4e-16).
+- ``W_k`` and ``M_{k+1}`` are written to global memory for the backward pass and, with
+  ``KernelOptions(refine=True)``, for one step of iterative refinement (the residual
+  ``r - H x`` solved with the same factors), which brings the backward error of the inverse
+  factors (about 50 times the scan's, 2e-14 on the solver's badly conditioned matrix) down to
+  the scan's (4e-16); off by default (:data:`REFINE`).
 
 A solve is then one launch that reads ``D``, ``O`` and ``r`` once, where the scan solve launches
 a few library kernels for each of its ``3 n`` dependent steps (on the H100 at B = 4000 the scan
@@ -32,7 +33,9 @@ one GPU thread a problem, 32 problems a warp) was correct but latency-bound: 25 
 than the scan at B = 1 and 4000. On an NVIDIA GPU the kernel is compiled by Triton
 (``benchmarks/kernel_compile.py`` compiles it without a GPU, about 3 s, and counts what a problem
 issues: at 2 warps with one right-hand side 204 registers and 0.90 M warp-instructions with
-stored blocks, 238 and 0.95 M from J's rows; at 4 warps 128 / 168 registers and 1.42 / 1.41 M);
+stored blocks, 238 and 0.95 M from J's rows; at 4 warps 128 / 168 registers and 1.42 / 1.41 M;
+at 1 warp 0.65 / 0.75 M, with spills; on the H100 at B = 4000 1 warp was the fastest, 1.70 us a
+problem against 2.37 with 2);
 elsewhere, and for blocks larger than 32, ``"fused"`` is the scan solve. Tests run the kernel
 in Pallas's interpreter.
 
@@ -50,11 +53,18 @@ import jax.numpy as jnp
 from jax import lax
 
 TILE = 32  # the register tile of one block: blocks up to 32 x 32
-# A program's warps. 2: 4 programs an SM (204-238 registers a thread), a third fewer
-# warp-instructions a problem than 4 (kernel_compile.py), 16 % faster than 4 at B = 4000 and 5 %
-# slower at B = 1 on the H200 (session 12, before this kernel's vectors were one column wide).
-NUM_WARPS = 2
+# A program's warps. 1: on the H100 (session 15) the solve at B = 4000 took 1.70 us a problem
+# against 2.37 with 2 warps and 3.51 with 4 (6 % slower at B = 1), and the B = 10,000 queue ran
+# 3068-3152 solved/s against 2826-2939 with 2 and 2729 with 4; the fewest warp-instructions a
+# problem (kernel_compile.py), though the kernel from J's rows spills at 1 warp.
+NUM_WARPS = 1
 WARPS = (1, 2, 4, 8)
+# The step of iterative refinement, off: the inverse factors alone leave a backward error of
+# ~2e-14 on the solver's badly conditioned normal matrix (with the refinement, the scan's
+# 4e-16), plenty for a Newton direction; the refinement costs a fifth of the solve (H100,
+# B = 4000, 2 warps: 2.37 against 1.93 us a problem) and the B = 10,000 queue took the same
+# steps with and without it (session 15).
+REFINE = False
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +73,7 @@ class KernelOptions:
     warps; ``refine``, the step of iterative refinement."""
 
     warps: int = NUM_WARPS
-    refine: bool = True
+    refine: bool = REFINE
 
     def __post_init__(self):
         if self.warps not in WARPS:

@@ -75,15 +75,14 @@ class SolverOptions:
     # else "scan" (H100: a step for one problem 1.28 against 7.41 ms, the B = 10,000 queue 2061
     # against 1282 solved/s).
     linear_solver: str = "auto"
-    # The fused kernel's warps a program (1, 2, 4 or 8; the kernel only): on the H200 its solve
-    # at B = 4000 took 4.54 us a problem with 2 warps against 5.42 with 4, at B = 1 1.13 against
-    # 1.08 ms (benchmarks/RESULTS.md, session 12); with one right-hand side 2 warps issue 0.90 M
-    # warp-instructions a problem against 1.42 M (session 14, kernel_compile.py).
+    # The fused kernel's warps a program (1, 2, 4 or 8; the kernel only): banded_kernel.NUM_WARPS,
+    # 1 (H100, session 15: the B = 10,000 queue 3461 solved/s with 1 warp and no refinement,
+    # 3170 with 2 warps and none, 3152 with 1 and refinement, 2826-2939 with 2 and refinement).
     kernel_warps: int = banded_kernel.NUM_WARPS
-    # The fused kernel's step of iterative refinement (the kernel only): its inverse factors
-    # leave a backward error of ~2e-14 on the solver's badly conditioned normal matrix, the
-    # refinement brings it to the scan's 4e-16 for a quarter of the solve's time (H200).
-    kernel_refine: bool = True
+    # The fused kernel's step of iterative refinement (the kernel only): banded_kernel.REFINE,
+    # off (a backward error of ~2e-14 instead of 4e-16 for a Newton direction whose convergence
+    # test is on the true residuals; a fifth of the solve's time; the same steps in the queue).
+    kernel_refine: bool = banded_kernel.REFINE
     # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
     # registers (banded.LeastSquares), so they never pass through global memory (False: the
     # blocks are formed by XLA and stored, as for the exact Hessian).

@@ -240,10 +240,10 @@ def test_fused_under_vmap_without_a_gpu_is_the_scan():
 
 def test_kernel_on_the_solvers_normal_matrix():
     """On the paper problem's badly conditioned Gauss-Newton matrix (N = 50, 51 blocks of
-    18 x 18, at the initial guess, lightly damped; condition number about 4e7) the kernel's
-    solution satisfies the system to the scan's backward error (4e-16; without the kernel's
-    refinement step the inverse factors give 2e-14) and agrees with the scan's block Cholesky to
-    the conditioning."""
+    18 x 18, at the initial guess, lightly damped; condition number about 4e7) the kernel with
+    its refinement step satisfies the system to the scan's backward error (4e-16) and agrees
+    with the scan's block Cholesky to the conditioning; without it (the default) the inverse
+    factors give about 2e-14."""
     import jaxdetumble as jd
     from jaxdetumble import nlp as _nlp
     from jaxdetumble import solver
@@ -254,17 +254,20 @@ def test_kernel_on_the_solvers_normal_matrix():
     D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
     D = D + 1e-3 * jnp.eye(D.shape[-1])[None]
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2] + (1,)))
-    x = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True)[0]).reshape(-1)
+    x = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True,
+                                              options=banded_kernel.KernelOptions(refine=True))[0]).reshape(-1)
     ref = np.asarray(banded.solve_many(D, O, r)).reshape(-1)
     H = np.asarray(banded.to_dense(D, O))
     backward = lambda x: np.abs(H @ x - np.asarray(r).reshape(-1)).max() / (np.abs(H).max() * np.abs(x).max())  # noqa: E731
     assert backward(x) < 1e-15
     eps_cond = np.finfo(float).eps * np.linalg.cond(H)
     assert np.abs(x - ref).max() / np.abs(ref).max() < 10 * eps_cond
-    # refine=False (a step_profile variant): the inverse factors alone, a larger backward error
-    x1 = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True,
-                                               options=banded_kernel.KernelOptions(refine=False))[0]).reshape(-1)
+    # the default (banded_kernel.REFINE, False): the inverse factors alone, a larger backward
+    # error, still far below what a Newton direction needs
+    assert not banded_kernel.KernelOptions().refine and not solver.SolverOptions().kernel_refine
+    x1 = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True)[0]).reshape(-1)
     assert 10 * backward(x) < backward(x1) < 1e-12
+    assert np.abs(x1 - ref).max() / np.abs(ref).max() < 1e3 * eps_cond
 
 
 def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
