@@ -55,8 +55,9 @@ from jax import lax
 TILE = 32  # the register tile of one block: blocks up to 32 x 32
 # A program's warps. 1: on the H100 (session 15) the solve at B = 4000 took 1.70 us a problem
 # against 2.37 with 2 warps and 3.51 with 4 (6 % slower at B = 1), and the B = 10,000 queue ran
-# 3068-3152 solved/s against 2826-2939 with 2 and 2729 with 4; the fewest warp-instructions a
-# problem (kernel_compile.py), though the kernel from J's rows spills at 1 warp.
+# 3068-3152 solved/s against 2826-2939 with 2 and 2729 with 4 (with refinement; without it
+# 3461 with 1 warp, 3168-3170 with 2); the fewest warp-instructions a problem
+# (kernel_compile.py), though the kernel from J's rows spills at 1 warp.
 NUM_WARPS = 1
 WARPS = (1, 2, 4, 8)
 # The step of iterative refinement, off: the inverse factors alone leave a backward error of

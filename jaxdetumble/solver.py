@@ -75,13 +75,10 @@ class SolverOptions:
     # else "scan" (H100: a step for one problem 1.28 against 7.41 ms, the B = 10,000 queue 2061
     # against 1282 solved/s).
     linear_solver: str = "auto"
-    # The fused kernel's warps a program (1, 2, 4 or 8; the kernel only): banded_kernel.NUM_WARPS,
-    # 1 (H100, session 15: the B = 10,000 queue 3461 solved/s with 1 warp and no refinement,
-    # 3170 with 2 warps and none, 3152 with 1 and refinement, 2826-2939 with 2 and refinement).
+    # The fused kernel's warps a program (1, 2, 4 or 8) and its step of iterative refinement (the
+    # kernel only); the defaults and the measurements behind them are banded_kernel's
+    # NUM_WARPS (1) and REFINE (off).
     kernel_warps: int = banded_kernel.NUM_WARPS
-    # The fused kernel's step of iterative refinement (the kernel only): banded_kernel.REFINE,
-    # off (a backward error of ~2e-14 instead of 4e-16 for a Newton direction whose convergence
-    # test is on the true residuals; a fifth of the solve's time; the same steps in the queue).
     kernel_refine: bool = banded_kernel.REFINE
     # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
     # registers (banded.LeastSquares), so they never pass through global memory (False: the
