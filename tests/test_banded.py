@@ -19,12 +19,23 @@ def _random_banded(n, b, seed):
     return H, jnp.asarray(D), jnp.asarray(O), rng
 
 
+# Jitted (one compile per shape and method) rather than run op by op: eagerly, every operation
+# of the scans and of cyclic reduction's recursion is dispatched, and compiled, on its own.
+_solve = jax.jit(banded.solve, static_argnums=3)
+_bordered_solve = jax.jit(banded.bordered_solve, static_argnums=6)
+
+
+@jax.jit
+def _cholesky_and_cyclic(D, O, r):
+    return banded.cho_solve(banded.cholesky(D, O), r), banded.cyclic_solve(D, O, r)
+
+
 @pytest.mark.parametrize("method", banded.METHODS)
 def test_solve_matvec_and_dense_agree(method):
     H, D, O, rng = _random_banded(7, 5, 0)
     np.testing.assert_array_equal(np.asarray(banded.to_dense(D, O)), H)
     r = rng.normal(size=(7, 5))
-    x, ok = jax.jit(banded.solve, static_argnums=3)(D, O, jnp.asarray(r), method)
+    x, ok = _solve(D, O, jnp.asarray(r), method)
     assert bool(ok)
     np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(H, r.ravel()), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(np.asarray(banded.matvec(D, O, jnp.asarray(r))).ravel(), H @ r.ravel(), rtol=1e-13)
@@ -36,7 +47,7 @@ def test_bordered_solves(method):
     e, e2 = rng.normal(size=(6, 4)), rng.normal(size=(6, 4))
     c, r, rg = 1e3, rng.normal(size=(6, 4)), 0.7
     full = np.block([[H, e.reshape(-1, 1)], [e.reshape(1, -1), np.array([[c]])]])
-    x, xg, ok = banded.bordered_solve(D, O, jnp.asarray(e), c, jnp.asarray(r), rg, method)
+    x, xg, ok = _bordered_solve(D, O, jnp.asarray(e), c, jnp.asarray(r), rg, method)
     ref = np.linalg.solve(full, np.r_[r.ravel(), rg])
     assert bool(ok)
     np.testing.assert_allclose(np.r_[np.asarray(x).ravel(), float(xg)], ref, rtol=1e-11, atol=1e-12)
@@ -46,7 +57,7 @@ def test_bordered_solves(method):
 def test_indefinite_matrix_is_flagged(method):
     H, D, O, rng = _random_banded(5, 3, 2)
     for k in (1, 2):  # an odd block (eliminated first by cyclic reduction) and an even one
-        x, ok = banded.solve(D.at[k].set(-jnp.eye(3)), O, jnp.ones((5, 3)), method)
+        x, ok = _solve(D.at[k].set(-jnp.eye(3)), O, jnp.ones((5, 3)), method)
         assert not bool(ok), k
     with pytest.raises(ValueError, match="method='lu'"):
         banded.solve(D, O, jnp.ones((5, 3)), "lu")
@@ -59,10 +70,9 @@ def test_every_block_count():
         H, D, O, rng = _random_banded(n, 3, 10 + n)
         r = rng.normal(size=(n, 3, 2))
         ref = np.linalg.solve(H, r.reshape(n * 3, 2))
-        x = banded.cho_solve(banded.cholesky(D, O), jnp.asarray(r))
+        x, x_cyclic = _cholesky_and_cyclic(D, O, jnp.asarray(r))
         np.testing.assert_allclose(np.asarray(x).reshape(n * 3, 2), ref, rtol=1e-11, atol=1e-12, err_msg=f"n={n}")
-        x = banded.cyclic_solve(D, O, jnp.asarray(r))
-        np.testing.assert_allclose(np.asarray(x).reshape(n * 3, 2), ref, rtol=1e-11, atol=1e-12,
+        np.testing.assert_allclose(np.asarray(x_cyclic).reshape(n * 3, 2), ref, rtol=1e-11, atol=1e-12,
                                    err_msg=f"cyclic reduction, n={n}")
 
 
@@ -85,7 +95,7 @@ def test_lanes_under_vmap():
             x = np.asarray(solve(bad, O, jnp.asarray(r)))
             assert not np.isfinite(x[1]).all() and np.isfinite(x[[0, 2]]).all(), n
     H, D, O, _ = cases[0]
-    x = jax.vmap(lambda r: banded.solve_many(D, O, r, "lanes"))(jnp.asarray(r))
+    x = jax.jit(jax.vmap(lambda r: banded.solve_many(D, O, r, "lanes")))(jnp.asarray(r))
     for i in range(3):
         np.testing.assert_allclose(np.asarray(x[i]).reshape(-1, 2), np.linalg.solve(H, r[i].reshape(-1, 2)),
                                    rtol=1e-11, atol=1e-12)
@@ -108,10 +118,10 @@ def test_block_lu_solves_and_transposes_like_dense():
     rhs = np.r_[np.asarray(r).ravel(), 0.4]
     x, t = jax.jit(banded_lu.solve)(K, r, s)
     np.testing.assert_allclose(np.r_[np.asarray(x).ravel(), float(t)], np.linalg.solve(dense, rhs), rtol=1e-11, atol=1e-12)
-    y, u = banded_lu.matvec(K, r, s)
+    y, u = jax.jit(banded_lu.matvec)(K, r, s)
     np.testing.assert_allclose(np.r_[np.asarray(y).ravel(), float(u)], dense @ rhs, rtol=1e-13, atol=1e-13)
     # Reverse mode through the solve is a solve with K^T.
     c = jnp.asarray(rng.normal(size=(n, B)))
-    gr, gs = jax.grad(lambda r, s: jnp.vdot(c, banded_lu.solve(K, r, s)[0]), argnums=(0, 1))(r, s)
+    gr, gs = jax.jit(jax.grad(lambda r, s: jnp.vdot(c, banded_lu.solve(K, r, s)[0]), argnums=(0, 1)))(r, s)
     ref = np.linalg.solve(dense.T, np.r_[np.asarray(c).ravel(), 0.0])
     np.testing.assert_allclose(np.r_[np.asarray(gr).ravel(), float(gs)], ref, rtol=1e-11, atol=1e-12)
