@@ -207,8 +207,10 @@ def test_kernel_refine_reaches_the_kernel(monkeypatch):
     steps = []
     for refine in (True, False):
         opts = solver.SolverOptions(linear_solver="fused", kernel_refine=refine, max_iterations=7)
-        s = solver.init(p, *_nlp.initial_guess(p, sc), opts)
-        steps.append(np.asarray(solver.step(p, opts, s).Z.z))
+        # jitted (the kernel is recorded while the step is traced): one compile, where the
+        # step run op by op compiles each of its operations
+        first_step = jax.jit(lambda p: solver.step(p, opts, solver.init(p, *_nlp.initial_guess(p, sc), opts)).Z.z)
+        steps.append(np.asarray(first_step(p)))
         assert seen[-1] is refine
     np.testing.assert_allclose(steps[1], steps[0], rtol=1e-6, atol=1e-9)
     with pytest.raises(ValueError, match="kernel_refine"):
@@ -249,15 +251,20 @@ def test_kernel_on_the_solvers_normal_matrix():
     from jaxdetumble import solver
 
     sc = jd.load_scenario("paper")
-    p = _nlp.build_nlp(sc, "trapezoidal", 50)
-    s = solver.init(p, *_nlp.initial_guess(p, sc), solver.SolverOptions())
-    D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
-    D = D + 1e-3 * jnp.eye(D.shape[-1])[None]
+
+    @jax.jit  # one compile, where op by op each operation of the model is compiled on its own
+    def normal_matrix(sc):
+        p = _nlp.build_nlp(sc, "trapezoidal", 50)
+        s = solver.init(p, *_nlp.initial_guess(p, sc), solver.SolverOptions())
+        D, O, _, _ = _nlp.local_model(p, s.Z.z, s.T.z).normal(s.rho)
+        return D + 1e-3 * jnp.eye(D.shape[-1])[None], O
+
+    D, O = normal_matrix(sc)
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2] + (1,)))
     x = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True,
                                               options=banded_kernel.KernelOptions(refine=True))[0]).reshape(-1)
     ref = np.asarray(banded.solve_many(D, O, r)).reshape(-1)
-    H = np.asarray(banded.to_dense(D, O))
+    H = np.asarray(jax.jit(banded.to_dense)(D, O))
     backward = lambda x: np.abs(H @ x - np.asarray(r).reshape(-1)).max() / (np.abs(H).max() * np.abs(x).max())  # noqa: E731
     assert backward(x) < 1e-15
     eps_cond = np.finfo(float).eps * np.linalg.cond(H)
@@ -273,7 +280,9 @@ def test_kernel_on_the_solvers_normal_matrix():
 def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
     """The solver with linear_solver="fused" running the kernel itself (Pallas's interpreter,
     as if on a GPU): the paper problem alone and three Monte-Carlo samples under vmap (the
-    kernel's vmap rule) take the same steps to the same optima as with the scan."""
+    kernel's vmap rule) take the same steps to the same optima as with the scan. N = 20 (21
+    blocks of 18 x 18: the kernel's code paths are those of N = 50, and the interpreter runs
+    it in under half the time; the kernel on the N = 50 normal matrix is checked above)."""
     import functools
 
     import jaxdetumble as jd
@@ -283,12 +292,12 @@ def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
     sc = jd.load_scenario("paper")
     # max_iterations: an options value of its own, so no program compiled without the kernel is reused
     fused, scan = (jd.SolverOptions(linear_solver=m, max_iterations=499) for m in ("fused", "scan"))
-    a, b = jd.solve(sc, options=fused), jd.solve(sc, options=scan)
+    a, b = jd.solve(sc, nodes=20, options=fused), jd.solve(sc, nodes=20, options=scan)
     assert bool(a.converged) and int(a.stats.gn_iterations) == int(b.stats.gn_iterations)
     np.testing.assert_allclose(float(a.cost), float(b.cost), rtol=1e-12)
     x0 = jd.sample_initial_states(sc, 3, 1)
-    A = jd.solve_batch(sc, x0, options=fused, schedule="vmap")
-    B = jd.solve_batch(sc, x0, options=scan, schedule="vmap")
+    A = jd.solve_batch(sc, x0, nodes=20, options=fused, schedule="vmap")
+    B = jd.solve_batch(sc, x0, nodes=20, options=scan, schedule="vmap")
     assert np.asarray(A.converged).all()
     np.testing.assert_array_equal(np.asarray(A.stats.gn_iterations), np.asarray(B.stats.gn_iterations))
     np.testing.assert_allclose(np.asarray(A.cost), np.asarray(B.cost), rtol=1e-10)
