@@ -204,7 +204,9 @@ def test_auto_hessian_switches_where_gauss_newton_stalls(solved):
     default) stalls on it, and "auto" leaves the well-conditioned paper solve alone."""
     sc, sol, _ = solved["degenerate"]
     assert bool(sol.converged) and int(sol.stats.gn_iterations) <= 60
-    gn = jd.solve(sc, nodes=N, options=jd.SolverOptions(max_iterations=120))
+    # The default options (the program the paper solves compiled; 500 steps for a fixed T):
+    # Gauss-Newton still stalls at the iteration limit.
+    gn = jd.solve(sc, nodes=N)
     assert gn.status_enum == jd.Status.MAX_ITERATIONS
     assert float(gn.stats.stationarity) > 100 * jd.SolverOptions().stationarity_tol
     paper, gn_paper = solved["paper"][0], solved["paper"][1]
@@ -267,8 +269,11 @@ def test_transcriptions_agree_to_discretisation_error(paper, ipopt_fixed):
     c50 = ipopt_fixed.solve(paper).cost
     c100 = IpoptReference(nodes=100).solve(paper).cost
     c_star = (4.0 * c100 - c50) / 3.0
+    # Hermite-Simpson with the tighter stationarity of tests/test_implicit.py's Hermite-Simpson
+    # solves (N = 20 too), so that the suite compiles that solver once.
+    options = {"hermite-simpson": jd.SolverOptions(stationarity_tol=1e-10), "multiple-shooting": None}
     for method in ("hermite-simpson", "multiple-shooting"):
-        sol = jd.solve(paper, method=method, nodes=20)
+        sol = jd.solve(paper, method=method, nodes=20, options=options[method])
         assert bool(sol.converged), (method, sol.message)
         assert abs(float(sol.cost) - c_star) < 0.2 * abs(c50 - c_star), method
 
