@@ -342,8 +342,9 @@ _SHARDED = textwrap.dedent("""
 
 def test_sharded_over_four_cpu_devices(tmp_path, batched):
     out = tmp_path / "sharded.npz"
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4",
-               JAX_PLATFORMS="cpu")
+    # The suite's XLA_FLAGS too (tests/conftest.py: its CPU compile flag), and four devices.
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
     proc = subprocess.run([sys.executable, "-c", _SHARDED.format(B=B, N=N), str(out)], env=env,
