@@ -186,11 +186,12 @@ def test_queue_host_tail(batch, singles):
     """The queue hands its last stragglers to the host's CPU (``host_tail``): the same steps and
     optima as the one-by-one solves (the NaN element included); benchmarks/queue_model.py
     replays the device's share; with a host tail as large as the chunk the host takes every
-    step; none by default."""
+    step; none by default. (Each host_tail is a program of its own: 3, which hands the host
+    three problems in mid-solve, stands for the tails between none and all.)"""
     iters = np.array([int(s.stats.gn_iterations) for s in singles])
     padded = np.r_[iters, 0, 0]  # 6 problems and 2 NaN pads in a chunk of 8
     device_steps = {}
-    for host_tail in (0, 1, 3, 8):
+    for host_tail in (0, 3, 8):
         solver = BatchSolver(nodes=N, schedule="queue", chunk_size=8, width=8, min_width=1,
                              host_tail=host_tail)
         bs = solve_batch(batch, nodes=N, solver=solver)
@@ -199,7 +200,7 @@ def test_queue_host_tail(batch, singles):
         assert widths.sum() == solver.steps_executed, (host_tail, widths.sum(), solver.steps_executed)
         assert (solver.host_steps > 0) == (host_tail > 0) and sum(h.size for h in host) <= host_tail
         device_steps[host_tail] = solver.steps_executed
-    assert device_steps[0] > device_steps[1] > device_steps[3] > device_steps[8] == 0
+    assert device_steps[0] > device_steps[3] > device_steps[8] == 0
     assert solver.host_steps == iters.sum()  # host_tail 8: all on the host
     assert BatchSolver(nodes=N, schedule="queue").host_tail == 0  # opt-in
     with pytest.raises(ValueError, match="host_tail=-1"):
