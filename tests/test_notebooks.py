@@ -1,12 +1,15 @@
 """The notebooks: committed without outputs, and each runs top to bottom at its small size.
 
 Every notebook is executed in a fresh kernel (nbclient) with ``JAXDETUMBLE_NB_SIZE=small``, the
-checkout on ``PYTHONPATH`` and its files written under the test's ``tmp_path``; a cell that
-raises (the notebooks assert on their own results) fails the test with the cell's traceback.
+checkout on ``PYTHONPATH`` and its files written under a directory of its own; a cell that
+raises (the notebooks assert on their own results) fails the notebook's test with the cell's
+traceback. The kernels run at the same time (each its own process; a notebook keeps about one
+core busy, so on a two-core machine they overlap instead of queueing).
 """
 
 from __future__ import annotations
 
+import asyncio
 import os
 from pathlib import Path
 
@@ -38,18 +41,29 @@ def test_committed_without_outputs(path):
         assert "attachments" not in cell or not cell.attachments, f"{path.name}: cell {i} attachments"
 
 
-def run_notebook(path: Path, out: Path, monkeypatch) -> None:
-    monkeypatch.setenv("JAXDETUMBLE_NB_SIZE", "small")
-    monkeypatch.setenv("JAXDETUMBLE_NB_OUT", str(out))
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(
-        [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p]))
-    monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
+async def run_notebook(path: Path, out: Path) -> None:
+    """Execute ``path`` top to bottom in a fresh kernel, its files under ``out``."""
+    env = dict(os.environ, JAXDETUMBLE_NB_SIZE="small", JAXDETUMBLE_NB_OUT=str(out),
+               MPLBACKEND="module://matplotlib_inline.backend_inline")
+    env["PYTHONPATH"] = os.pathsep.join(
+        [str(ROOT)] + [p for p in os.environ.get("PYTHONPATH", "").split(os.pathsep) if p])
     nb = nbformat.read(path, as_version=4)
     client = NotebookClient(nb, timeout=CELL_TIMEOUT_S, kernel_name="python3",
                             resources={"metadata": {"path": str(NOTEBOOK_DIR)}})
-    client.execute()
+    await client.async_execute(env=env)  # the kernel's environment
+
+
+@pytest.fixture(scope="module")
+def executed(tmp_path_factory):
+    """Every notebook, run at once: ``{path: None, or the exception its run raised}``."""
+    async def run_all():
+        return await asyncio.gather(*(run_notebook(p, tmp_path_factory.mktemp(p.stem))
+                                      for p in NOTEBOOKS), return_exceptions=True)
+
+    return dict(zip(NOTEBOOKS, asyncio.run(run_all())))
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
-def test_notebook_runs(path, tmp_path, monkeypatch):
-    run_notebook(path, tmp_path, monkeypatch)
+def test_notebook_runs(path, executed):
+    if executed[path] is not None:
+        raise executed[path]
