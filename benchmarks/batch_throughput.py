@@ -62,6 +62,8 @@ def _parse(argv):
                     help="CPU only: split the host into this many XLA devices (jax_num_cpu_devices)")
     ap.add_argument("--nodes", type=int, default=50)
     ap.add_argument("--method", default="trapezoidal")
+    ap.add_argument("--algorithm", default=None, choices=("augmented-lagrangian", "sqp"),
+                    help="SolverOptions.algorithm (default: SolverOptions' default)")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
                     help="SolverOptions.hessian (default: SolverOptions' default)")
     ap.add_argument("--kernel-warps", type=int, default=None, choices=(1, 2, 4, 8),
@@ -130,7 +132,7 @@ def measure_ceilings(jax, jnp, device):
 
 
 def _options(jaxdetumble, args):
-    chosen = {k: v for k, v in (("hessian", args.hessian), ("linear_solver", args.linear_solver),
+    chosen = {k: v for k, v in (("algorithm", args.algorithm), ("hessian", args.hessian), ("linear_solver", args.linear_solver),
                                 ("kernel_warps", args.kernel_warps),
                                 ("kernel_refine", True if args.kernel_refine else None),
                                 ("kernel_least_squares", False if args.kernel_stored_blocks else None))

@@ -53,6 +53,7 @@ from jaxdetumble.status import Status
 
 
 HESSIANS = ("gauss-newton", "exact", "auto")
+ALGORITHMS = ("augmented-lagrangian", "sqp")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +64,10 @@ class SolverOptions:
     # distribution needs at most ~450 with hessian="auto"), 2000 with a free T (heavy targets
     # with bound position arcs need up to ~700; README "Free T on heavy targets").
     max_iterations: int | None = None
+    # "augmented-lagrangian" (this module) or "sqp" (jaxdetumble/sqp.py: the defects kept as
+    # constraints of every step, the exact Hessian of the Lagrangian, a filter line search; on the
+    # default Monte-Carlo distribution 15.2 steps a problem against 22.8, benchmarks/RESULTS.md).
+    algorithm: str = "augmented-lagrangian"
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
@@ -105,9 +110,15 @@ class SolverOptions:
     multiplier_max: float = 1e12
     infeasible_after: int = 4  # multiplier updates without progress before "infeasible"
     interior_push: float = 1e-2  # initial distance from the bounds (scaled units)
+    # algorithm="sqp": the KKT system's regularisation (J^T J's weight; the exact KKT step as it
+    # grows) and the barrier problem's tolerance, this times beta, before beta falls.
+    sqp_rho: float = 1e6
+    sqp_barrier_tol_factor: float = 10.0
     debug: bool = False
 
     def __post_init__(self):
+        if self.algorithm not in ALGORITHMS:
+            raise ValueError(f"algorithm={self.algorithm!r} must be one of {ALGORITHMS}")
         if self.hessian not in HESSIANS:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
         if self.linear_solver not in banded.METHODS:
@@ -120,7 +131,7 @@ class SolverOptions:
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
-                     "beta0", "beta_min"):
+                     "beta0", "beta_min", "sqp_rho", "sqp_barrier_tol_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be positive")
 
@@ -161,6 +172,8 @@ class SolverState(NamedTuple):
     n_slow: jax.Array  # consecutive full steps that removed less than half of the KKT error
     full: jax.Array  # the last step was a full (undamped, unshortened) accepted step
     exact: jax.Array  # hessian="auto": the exact Hessian is in use
+    filter: jax.Array  # algorithm="sqp": (2, sqp.FILTER_SIZE) filter entries (theta, phi)
+    theta0: jax.Array  # algorithm="sqp": |c|_1 at the first step (-1 before it)
 
 
 def _gradient(nlp: NLP, d, lam, rho):
@@ -305,23 +318,32 @@ def _box_init(z, lo, hi, beta, push):
 
 
 def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
+    from jaxdetumble.sqp import empty_filter
+
+    sqp = opts.algorithm == "sqp"
     N = nlp.nodes
     n_c = jax.eval_shape(interval_fn(nlp), stack_intervals(Z0, zT0)[0])[1].shape[0]
     f64 = lambda v: jnp.asarray(v, Z0.dtype)
     return SolverState(
         Z=_box_init(Z0, nlp.lower, nlp.upper, opts.beta0, opts.interior_push),
         T=_box_init(f64(zT0), nlp.T_lower, nlp.T_upper, opts.beta0, opts.interior_push),
-        lam=jnp.zeros((N, n_c), Z0.dtype), rho=f64(opts.rho0), beta=f64(opts.beta0),
-        mu=f64(opts.mu0), c_prev=f64(jnp.inf), n_stuck=jnp.asarray(0),
+        lam=jnp.zeros((N, n_c), Z0.dtype), rho=f64(0.0 if sqp else opts.rho0), beta=f64(opts.beta0),
+        mu=f64(0.0 if sqp else opts.mu0), c_prev=f64(jnp.inf), n_stuck=jnp.asarray(0),
         steps=jnp.asarray(0), outer=jnp.asarray(0), status=jnp.asarray(int(Status.RUNNING)),
         kkt_error=f64(jnp.inf), max_defect=f64(jnp.inf), n_slow=jnp.asarray(0),
         full=jnp.asarray(False),
         exact=jnp.asarray(opts.hessian == "exact"),
+        filter=empty_filter(Z0.dtype), theta0=f64(-1.0),
     )
 
 
 def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
-    """One iteration: outer update if the inner problem is solved, then one damped step."""
+    """One iteration: outer update if the inner problem is solved, then one damped step
+    (``algorithm="sqp"``: :func:`jaxdetumble.sqp.step`)."""
+    if opts.algorithm == "sqp":
+        from jaxdetumble import sqp  # sqp builds on this module's helpers
+
+        return sqp.step(nlp, opts, s)
     lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
     d = local_model(nlp, s.Z.z, s.T.z)
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
@@ -448,7 +470,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         steps=s.steps + jnp.where(keep, 0, 1), outer=s.outer + do_outer.astype(s.outer.dtype),
         status=status, kkt_error=kkt0, max_defect=cmax, n_slow=n_slow,
         full=take & (j == 0) & (alpha == 1.0),
-        exact=exact,
+        exact=exact, filter=s.filter, theta0=s.theta0,
     )
 
 

@@ -137,12 +137,16 @@ def test_constraints_met_in_si_units(solved, case):
 
 @pytest.mark.parametrize("case", ["paper", "anisotropic", "fast-tumble", "degenerate"])
 def test_kkt_conditions(solved, case):
+    sc, sol, _ = solved[case]
+    assert_kkt(sc, sol, N, touches_upper_x=(case == "paper"))
+
+
+def assert_kkt(sc, sol, nodes, touches_upper_x=False):
     """KKT of the NLP in SI units with an independent Lagrangian and the returned multipliers:
     stationarity ``grad cost + J_c^T lam - nu = 0``, dual feasibility (``nu >= 0`` pushes up
     from a lower bound) and complementarity (``nu`` vanishes away from the bounds)."""
-    sc, sol, _ = solved[case]
     lam, nu = sol.multipliers, np.asarray(sol.bound_multipliers)
-    h = float(sol.T) / N
+    h = float(sol.T) / nodes
 
     def lagrangian(X, U):
         F = jax.vmap(lambda x, u: state_derivative(x, u, sc.mass, sc.inertia))(X, U)
@@ -168,7 +172,7 @@ def test_kkt_conditions(solved, case):
     comp = np.maximum(nu, 0.0) * (z - lo) + np.maximum(-nu, 0.0) * (hi - z)
     assert np.max(comp[free] / scale) <= 1e-6
     active = free & (np.abs(nu * half) / scale > 1e-4)
-    if case == "paper":
+    if touches_upper_x:
         assert (active[:, 0] & (nu[:, 0] < 0)).any(), "the paper optimum touches x_upper[0]"
 
 

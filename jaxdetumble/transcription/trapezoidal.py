@@ -60,3 +60,30 @@ class Trapezoidal(Transcription):
             c=(X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])) / defect_scale[None],
             A=(-E - 0.5 * h * JF[:-1]) * col * row, B=(E - 0.5 * h * JF[1:]) * col * row,
             t=(-0.5 / nodes) * (F[:-1] + F[1:]) * T_scale / defect_scale[None])
+
+    def curvature(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale, cost_scale, lam):
+        """The second-order terms of the exact Hessian of ``0.5 |r|^2 + lam^T c`` that
+        Gauss-Newton drops, ``r^T d2r + lam^T d2c``, in the scaled variables of
+        :mod:`jaxdetumble.local_model` (``lam`` (N, n_c) in its units), as block-tridiagonal
+        ``D, O, e, corner``. Node-wise: the defects are linear in the states but for
+        ``-h/2 (f_k + f_{k+1})`` and each residual belongs to one node, so the terms are the
+        Hessians of one function of ``[z_j, zT]`` a node (``O`` is zero): the same matrix as
+        the interval-wise Hessians (``solver._curvature``) at a fraction of their cost."""
+        n = self.node_dim
+        h = T / nodes
+        rd_now = jnp.sqrt(model.w2 * h / cost_scale) * jax.vmap(lambda w: self._node(model, w)[1])(W)
+        mult = jnp.full(nodes + 1, 2.0, W.dtype).at[0].set(1.0).at[-1].set(1.0)
+        pad = jnp.zeros((1, lam.shape[1]), lam.dtype)
+        mu = (jnp.concatenate([pad, lam]) + jnp.concatenate([lam, pad])) / defect_scale[None]
+
+        def node(y, r_j, mu_j, m_j):
+            w, Tn = y[:n] * scale, y[n] * T_scale
+            hn = Tn / nodes
+            F, Fd = self._node(model, w)
+            rd = jnp.sqrt(model.w2 * hn / cost_scale) * Fd
+            return m_j * jnp.vdot(r_j, rd) - 0.5 * hn * jnp.vdot(mu_j, F)
+
+        y = jnp.concatenate([W / scale[None], jnp.broadcast_to(T / T_scale, (nodes + 1, 1))], axis=1)
+        H = jax.vmap(jax.hessian(node))(y, rd_now, mu, mult)
+        D, e = H[:, :n, :n], H[:, :n, n]
+        return D, jnp.zeros((nodes, n, n), W.dtype), e, jnp.sum(H[:, n, n])

@@ -1,0 +1,201 @@
+"""Interior-point SQP with a filter line search: ``SolverOptions(algorithm="sqp")``.
+
+The same NLP, barrier and block-tridiagonal solves as :mod:`jaxdetumble.solver`, but the defects
+stay constraints of every step, as in IPOPT (Wachter and Biegler 2006), instead of entering an
+augmented Lagrangian whose multipliers change only between inner problems:
+
+- Step: the Newton step of the barrier problem's KKT conditions with the exact Hessian of the
+  Lagrangian ``W = J_r^T J_r + r^T d2r + lam^T d2c``, from the regularised KKT system
+  ``[[W + Sigma + delta I, J^T], [J, -I / rho]] [dz; dlam] = -[g + J^T lam; c]``, i.e. one
+  symmetric positive definite block-tridiagonal solve
+  ``(W + Sigma + delta I + rho J^T J) dz = -(g_beta + J^T (lam + rho c))`` and
+  ``dlam = rho (c + J dz)`` (``rho = SolverOptions.sqp_rho``; as ``rho -> inf`` the exact
+  KKT step; at a fixed point ``c = 0`` exactly, whatever ``rho``).
+- Inertia: the matrix is positive definite iff ``W + Sigma`` is on the null space of ``J`` (for
+  ``rho`` large), the condition of a descent step; where the Cholesky factorisation fails the
+  step is rejected and ``delta`` raised (1e-4, then x8; /3 after a success), IPOPT's inertia
+  correction, one factorisation a step.
+- Line search: a filter on ``(theta, phi)``, ``theta = |c|_1``, ``phi`` the barrier objective,
+  with IPOPT's switching condition and Armijo test on ``phi`` for small ``theta``; backtracking
+  from the fraction-to-the-boundary length (the first trial alone, the shorter ones only where
+  it fails). The filter holds the last ``FILTER_SIZE`` entries and is cleared when ``beta``
+  falls. Multipliers move with the primal step length.
+- Barrier: ``beta`` falls (``min(0.2 beta, beta^1.5)``, to ``beta_min``) once the barrier
+  problem's KKT error, defects included, is at most ``sqp_barrier_tol_factor * beta`` (IPOPT's
+  monotone rule).
+
+Why (benchmarks/RESULTS.md, session 17): Gauss-Newton leaves out the defects' curvature
+``lam^T d2c``, which near the active position bounds is large; the augmented Lagrangian's exact
+Hessian adds ``(lam + rho c)^T d2c``, indefinite for large ``rho c``. Here the curvature is
+weighted by the multipliers alone and only needs to be positive on the null space of ``J``.
+
+No restoration phase: a problem whose line search fails repeatedly ends STALLED.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+from jaxdetumble import banded
+from jaxdetumble import solver as S
+from jaxdetumble.nlp import NLP, local_model, scaled_residuals
+from jaxdetumble.status import Status
+
+FILTER_SIZE = 16
+_GAMMA = 1e-5  # filter margins gamma_theta = gamma_phi
+_ETA = 1e-4  # Armijo constant
+_S_THETA, _S_PHI = 1.1, 2.3  # switching-condition exponents
+_DELTA_FIRST, _DELTA_UP, _DELTA_DOWN = 1e-4, 8.0, 3.0  # inertia correction
+
+
+def empty_filter(dtype) -> jax.Array:
+    """(2, FILTER_SIZE): the filter's (theta, phi) entries, +inf where empty."""
+    return jnp.full((2, FILTER_SIZE), jnp.inf, dtype)
+
+
+def _linearised_defects(d, dZ, dT):
+    """``c + J dz`` per interval, for either model form (:mod:`jaxdetumble.local_model`)."""
+    if hasattr(d, "A"):  # NodeModel: J = [A_k, B_k, t_k]
+        return (d.c + jnp.einsum("kci,ki->kc", d.A, dZ[:-1]) + jnp.einsum("kci,ki->kc", d.B, dZ[1:])
+                + d.t * dT)
+    N = d.c.shape[0]
+    dy = jnp.concatenate([dZ[:-1], dZ[1:], jnp.broadcast_to(dT, (N, 1))], axis=1)
+    return d.c + jnp.einsum("kci,ki->kc", d.Jc, dy)
+
+
+def curvature(nlp: NLP, Z, zT, r, lam):
+    """``r^T d2r + lam^T d2c`` as block-tridiagonal ``D, O, e, corner``: node-wise where the
+    transcription gives it (trapezoidal), else by interval (``solver._curvature``)."""
+    tr = nlp.transcription
+    if hasattr(tr, "curvature"):
+        W, T = nlp.unscale(Z, zT)
+        return tr.curvature(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale, nlp.defect_scale,
+                            nlp.cost_scale, lam)
+    return S._curvature((nlp, Z, zT, r, lam))
+
+
+def _objective(nlp: NLP, r, Z, zT, beta):
+    """phi: the barrier objective (normalised), no constraint terms."""
+    return S._merit(nlp, r, jnp.zeros(()), Z, zT, 0.0, 0.0, beta)
+
+
+def step(nlp: NLP, opts, s):
+    """One SQP iteration on a :class:`jaxdetumble.solver.SolverState` (``mu`` is the inertia
+    correction ``delta``, ``outer`` counts the barrier updates, ``rho`` stays 0: the multipliers
+    are ``lam`` alone)."""
+    lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
+    zero_lam = jnp.zeros_like(s.lam)
+    d = local_model(nlp, s.Z.z, s.T.z)
+    cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
+    gZ, gT = S._gradient(nlp, d, s.lam, 0.0)  # Lagrangian gradient
+    kkt0 = jnp.maximum(S._kkt(s.Z, gZ, lZ, uZ, 0.0), S._kkt(s.T, gT, lT, uT, 0.0))
+    kkt_b = jnp.maximum(jnp.maximum(S._kkt(s.Z, gZ, lZ, uZ, s.beta), S._kkt(s.T, gT, lT, uT, s.beta)),
+                        jnp.max(jnp.abs(d.c)))
+    finite = jnp.isfinite(kkt0) & jnp.isfinite(cmax)
+    converged = finite & (kkt0 <= opts.stationarity_tol) & (cmax <= opts.constraint_tol)
+
+    # Barrier update (monotone), the filter cleared with it.
+    upd = finite & ~converged & (kkt_b <= opts.sqp_barrier_tol_factor * s.beta) & (s.beta > opts.beta_min)
+    beta = jnp.where(upd, jnp.maximum(opts.beta_min, jnp.minimum(0.2 * s.beta, s.beta**1.5)), s.beta)
+    filt = jnp.where(upd, jnp.inf, s.filter)
+
+    # The regularised KKT step with the exact Hessian of the Lagrangian.
+    rho = opts.sqp_rho
+    D, O, e, cTT = d.normal(rho)
+    cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam)
+    D, O, e, cTT = D + cD, O + cO, e + ce, cTT + cc
+    free_b = uZ > lZ
+    sigZ_l = jnp.where(free_b, s.Z.zl / jnp.where(free_b, s.Z.z - lZ, 1.0), 0.0)
+    sigZ_u = jnp.where(free_b, s.Z.zu / jnp.where(free_b, uZ - s.Z.z, 1.0), 0.0)
+    fixed = (~free_b).astype(D.dtype)
+    free = 1.0 - fixed
+    Dm = free[:, :, None] * D * free[:, None, :] + jax.vmap(jnp.diag)(sigZ_l + sigZ_u + s.mu * free + fixed)
+    Om = free[:-1, :, None] * O * free[1:, None, :]
+    aZ, aT = S._gradient(nlp, d, s.lam, rho)
+    bgZ = S._barrier_gradient(s.Z, aZ, lZ, uZ, beta)
+    fZ, fT = S._gradient(nlp, d, zero_lam, 0.0)  # gradient of phi's objective part
+    fbZ = S._barrier_gradient(s.Z, fZ, lZ, uZ, beta)
+    if nlp.free_time:
+        sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
+        bgT = aT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
+        fbT = fT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
+        dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
+                                           opts.linear_solver, opts.kernel)
+    else:
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel)
+        dT = fbT = jnp.zeros_like(s.T.z)
+    dZ, dT = jnp.where(ok, dZ, 0.0), jnp.where(ok, dT, 0.0)
+    dlam = rho * _linearised_defects(d, dZ, dT)
+    tau = jnp.clip(1.0 - beta, 0.99, 0.995)
+    alpha_max = jnp.minimum(S._max_step(s.Z.z, dZ, lZ, uZ, tau), S._max_step(s.T.z, dT, lT, uT, tau))
+
+    # Filter line search (IPOPT's, without second-order corrections or restoration).
+    theta = jnp.sum(jnp.abs(d.c))
+    theta0 = jnp.where(s.theta0 < 0, theta, s.theta0)
+    theta_max, theta_min = 1e4 * jnp.maximum(1.0, theta0), 1e-4 * jnp.maximum(1.0, theta0)
+    phi = _objective(nlp, d.r, s.Z.z, s.T.z, beta)
+    slope = jnp.vdot(fbZ, dZ) + fbT * dT
+    alphas = alpha_max * 0.5 ** jnp.arange(opts.line_search_steps, dtype=D.dtype)
+
+    def judge(a):
+        Zt, zTt = s.Z.z + a * dZ, s.T.z + a * dT
+        r_t, c_t = scaled_residuals(nlp, Zt, zTt)
+        th, ph = jnp.sum(jnp.abs(c_t)), _objective(nlp, r_t, Zt, zTt, beta)
+        switch = (slope < 0) & (a * (-slope) ** _S_PHI > theta ** _S_THETA)
+        f_type = switch & (theta <= theta_min)
+        armijo = ph <= phi + _ETA * a * slope
+        enough = (th <= (1 - _GAMMA) * theta) | (ph <= phi - _GAMMA * theta)
+        blocked = jnp.any((th >= filt[0]) & (ph >= filt[1]))
+        good = jnp.isfinite(ph) & jnp.isfinite(th) & (th <= theta_max) & ~blocked & jnp.where(f_type, armijo, enough)
+        return good, f_type
+
+    first, f_first = judge(alphas[0])
+    rest, f_rest = lax.cond(first, lambda: (jnp.zeros(alphas.shape[0] - 1, bool), jnp.zeros(alphas.shape[0] - 1, bool)),
+                            lambda: jax.vmap(judge)(alphas[1:]))
+    good = jnp.concatenate([first[None], rest])
+    f_type = jnp.concatenate([f_first[None], f_rest])
+    accept = ok & jnp.any(good)
+    j = jnp.argmax(good)
+    alpha = alphas[j]
+    slot = s.steps % FILTER_SIZE
+    entry = jnp.stack([(1 - _GAMMA) * theta, phi - _GAMMA * theta])
+    filt = jnp.where(accept & ~f_type[j], filt.at[:, slot].set(entry), filt)
+
+    # Inertia correction: raised after a failed factorisation (or a failed line search).
+    mu = jnp.where(ok, jnp.where(s.mu / _DELTA_DOWN < 1e-20, 0.0, s.mu / _DELTA_DOWN),
+                   jnp.where(s.mu == 0, _DELTA_FIRST, _DELTA_UP * s.mu))
+    mu = jnp.where(ok & ~accept, jnp.maximum(10.0 * s.mu, 1e-8), mu)
+    stalled = mu > opts.mu_max
+
+    dzlZ, dzuZ = S._dual_step(s.Z, dZ, lZ, uZ, beta, sigZ_l, sigZ_u)
+    if nlp.free_time:
+        dzlT, dzuT = S._dual_step(s.T, dT, lT, uT, beta, sigT_l, sigT_u)
+    else:
+        dzlT = dzuT = jnp.zeros_like(s.T.z)
+    pos = lambda z, dz: jnp.min(jnp.where(dz < 0, -tau * z / jnp.where(dz < 0, dz, -1.0), 1.0))
+    alpha_d = jnp.minimum(1.0, jnp.minimum(jnp.minimum(pos(s.Z.zl, dzlZ), pos(s.Z.zu, dzuZ)),
+                                          jnp.minimum(pos(s.T.zl, dzlT), pos(s.T.zu, dzuT))))
+    Z_new = S._reset_duals(S.Box(s.Z.z + alpha * dZ, s.Z.zl + alpha_d * dzlZ, s.Z.zu + alpha_d * dzuZ), lZ, uZ, beta)
+    T_new = S._reset_duals(S.Box(s.T.z + alpha * dT, s.T.zl + alpha_d * dzlT, s.T.zu + alpha_d * dzuT), lT, uT, beta)
+    lam_new = jnp.clip(s.lam + alpha * dlam, -opts.multiplier_max, opts.multiplier_max)
+
+    status = jnp.select(
+        [~finite, converged, stalled, s.steps + 1 >= opts.iteration_limit(nlp.free_time)],
+        [int(Status.NON_FINITE), int(Status.CONVERGED), int(Status.STALLED), int(Status.MAX_ITERATIONS)],
+        int(Status.RUNNING),
+    )
+    keep = converged | ~finite
+    take = accept & ~keep
+    pick = lambda new, old: jax.tree.map(lambda a, b: jnp.where(take, a, b), new, old)
+    if opts.debug:
+        jax.debug.print("sqp it {} kkt0 {:.2e} kktb {:.2e} c {:.2e} beta {:.1e} delta {:.1e} a {:.2e} j {} ok {} acc {}",
+                        s.steps, kkt0, kkt_b, cmax, s.beta, s.mu, alpha, j, ok, accept)
+    return s._replace(
+        Z=pick(Z_new, s.Z), T=pick(T_new, s.T), lam=jnp.where(take, lam_new, s.lam),
+        beta=jnp.where(keep, s.beta, beta), mu=mu, steps=s.steps + jnp.where(keep, 0, 1),
+        outer=s.outer + (upd & ~keep).astype(s.outer.dtype), status=status, kkt_error=kkt0,
+        max_defect=cmax, full=take & (j == 0) & (alpha == 1.0),
+        filter=jnp.where(keep, s.filter, filt), theta0=theta0,
+    )
