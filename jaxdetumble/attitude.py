@@ -68,6 +68,9 @@ class EulerAttitude:
 
     name: str = "euler"
     state_dim: int = dynamics.STATE_DIM
+    # Where in a node block [x, u] the dynamics are nonlinear (psi, psidot, tau): the only
+    # rows and columns of their second derivatives (Trapezoidal.curvature).
+    curvature_indices: tuple = (3, 4, 5, 9, 10, 11, 15, 16, 17)
 
     def state_derivative(self, x, u, model):
         return dynamics.state_derivative(x, u, model.mass, model.inertia)
@@ -129,6 +132,8 @@ class QuaternionAttitude:
 
     name: str = "quaternion"
     state_dim: int = qd.STATE_DIM
+    # Where the dynamics are nonlinear (q, omega, tau; tau through I_w(q)^-1).
+    curvature_indices: tuple = (3, 4, 5, 6, 10, 11, 12, 16, 17, 18)
 
     def state_derivative(self, x, u, model):
         return qd.state_derivative(x, u, model.mass, model.inertia, model.attitude0)

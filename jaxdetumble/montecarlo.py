@@ -47,7 +47,7 @@ from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
 from jaxdetumble.solution import active_bound_counts
 from jaxdetumble.solve import check_solve_args
-from jaxdetumble.solver import HESSIANS, SolverOptions
+from jaxdetumble.solver import ALGORITHMS, HESSIANS, SolverOptions
 from jaxdetumble.status import Status
 from jaxdetumble.study_report import format_vec, write_report
 
@@ -444,6 +444,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="attitude form of the transcription (default euler, the paper's)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="solver iteration limit (default: SolverOptions)")
+    parser.add_argument("--algorithm", default=None, choices=ALGORITHMS,
+                        help="SolverOptions.algorithm (default augmented-lagrangian; sqp: the "
+                             "defects kept as constraints, the exact Hessian of the Lagrangian)")
     parser.add_argument("--hessian", default=None, choices=HESSIANS,
                         help="SolverOptions.hessian (default gauss-newton; auto: the exact "
                              "Hessian where Gauss-Newton stalls, 100 %% converged on the default "
@@ -502,8 +505,8 @@ def run(args) -> int:
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.num_processes, process_id=args.process_id)
     devices = jax.local_devices(backend=args.device) if args.device else jax.local_devices()
-    chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian))
-              if v is not None}
+    chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian),
+                                ("algorithm", args.algorithm)) if v is not None}
     options = SolverOptions(**chosen)
     scenario = load_scenario(args.scenario)
     if args.verify and (note := find_verifier()[1]):

@@ -29,7 +29,9 @@ Why (benchmarks/RESULTS.md, session 17): Gauss-Newton leaves out the defects' cu
 Hessian adds ``(lam + rho c)^T d2c``, indefinite for large ``rho c``. Here the curvature is
 weighted by the multipliers alone and only needs to be positive on the null space of ``J``.
 
-No restoration phase: a problem whose line search fails repeatedly ends STALLED.
+No restoration phase: a problem whose line search fails repeatedly ends STALLED, or INFEASIBLE
+where its defects are then still above ``INFEASIBLE_DEFECT`` (e.g. wrench limits too small to
+remove the momentum within T: tests/test_sqp.py).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ _GAMMA = 1e-5  # filter margins gamma_theta = gamma_phi
 _ETA = 1e-4  # Armijo constant
 _S_THETA, _S_PHI = 1.1, 2.3  # switching-condition exponents
 _DELTA_FIRST, _DELTA_UP, _DELTA_DOWN = 1e-4, 8.0, 3.0  # inertia correction
+INFEASIBLE_DEFECT = 1e-6  # max |c| (SI) above which a stall is reported INFEASIBLE
 
 
 def empty_filter(dtype) -> jax.Array:
@@ -168,6 +171,8 @@ def step(nlp: NLP, opts, s):
                    jnp.where(s.mu == 0, _DELTA_FIRST, _DELTA_UP * s.mu))
     mu = jnp.where(ok & ~accept, jnp.maximum(10.0 * s.mu, 1e-8), mu)
     stalled = mu > opts.mu_max
+    # Stalled far from feasibility: the linearised defects could not be reduced within the box.
+    infeasible = stalled & (cmax > INFEASIBLE_DEFECT)
 
     dzlZ, dzuZ = S._dual_step(s.Z, dZ, lZ, uZ, beta, sigZ_l, sigZ_u)
     if nlp.free_time:
@@ -182,8 +187,9 @@ def step(nlp: NLP, opts, s):
     lam_new = jnp.clip(s.lam + alpha * dlam, -opts.multiplier_max, opts.multiplier_max)
 
     status = jnp.select(
-        [~finite, converged, stalled, s.steps + 1 >= opts.iteration_limit(nlp.free_time)],
-        [int(Status.NON_FINITE), int(Status.CONVERGED), int(Status.STALLED), int(Status.MAX_ITERATIONS)],
+        [~finite, converged, infeasible, stalled, s.steps + 1 >= opts.iteration_limit(nlp.free_time)],
+        [int(Status.NON_FINITE), int(Status.CONVERGED), int(Status.INFEASIBLE), int(Status.STALLED),
+         int(Status.MAX_ITERATIONS)],
         int(Status.RUNNING),
     )
     keep = converged | ~finite

@@ -23,7 +23,8 @@ MESSAGES = {
     Status.CONVERGED: "converged: every constraint met to the tolerance and the Lagrangian stationary",
     Status.MAX_ITERATIONS: "not converged: the Gauss-Newton iteration limit was reached",
     Status.INFEASIBLE: (
-        "infeasible: the defects stopped decreasing while the penalty grew; no trajectory "
+        "infeasible: the defects stopped decreasing (while the penalty grew; with "
+        "algorithm='sqp': no step could reduce them any further); no trajectory "
         "within the bounds appears to meet the dynamics and boundary conditions "
         "(e.g. the wrench limits are too small to remove the momentum within T)"
     ),

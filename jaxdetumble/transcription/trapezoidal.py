@@ -66,24 +66,36 @@ class Trapezoidal(Transcription):
         Gauss-Newton drops, ``r^T d2r + lam^T d2c``, in the scaled variables of
         :mod:`jaxdetumble.local_model` (``lam`` (N, n_c) in its units), as block-tridiagonal
         ``D, O, e, corner``. Node-wise: the defects are linear in the states but for
-        ``-h/2 (f_k + f_{k+1})`` and each residual belongs to one node, so the terms are the
-        Hessians of one function of ``[z_j, zT]`` a node (``O`` is zero): the same matrix as
-        the interval-wise Hessians (``solver._curvature``) at a fraction of their cost."""
-        n = self.node_dim
-        h = T / nodes
-        rd_now = jnp.sqrt(model.w2 * h / cost_scale) * jax.vmap(lambda w: self._node(model, w)[1])(W)
+        ``-h/2 (f_k + f_{k+1})`` and each residual belongs to one node, so ``O`` is zero and
+        node j's block is the Hessian of ``mult_j a(T) r_j . F_dis(z_j) - T/(2N) mu_j . f(z_j)``
+        (``a = sqrt(w2 h)``, ``mu_j = lam_{j-1} + lam_j``): ``f``'s over the variables it is
+        nonlinear in (the attitude form's ``curvature_indices``), ``F_dis``'s over ``p, f``
+        (it is bilinear), and the T terms from both gradients. The same matrix as the
+        interval-wise Hessians (``solver._curvature``; tests/test_sqp.py) at a fraction of
+        their cost."""
+        n, s = self.node_dim, self.state_dim
+        idx = jnp.asarray(self.form.curvature_indices)
+        pf = jnp.asarray([0, 1, 2, s, s + 1, s + 2])  # p and f
+        a = jnp.sqrt(model.w2 * T / nodes / cost_scale)
+        r_now = a * jax.vmap(lambda w: self._node(model, w)[1])(W)
         mult = jnp.full(nodes + 1, 2.0, W.dtype).at[0].set(1.0).at[-1].set(1.0)
         pad = jnp.zeros((1, lam.shape[1]), lam.dtype)
         mu = (jnp.concatenate([pad, lam]) + jnp.concatenate([lam, pad])) / defect_scale[None]
 
-        def node(y, r_j, mu_j, m_j):
-            w, Tn = y[:n] * scale, y[n] * T_scale
-            hn = Tn / nodes
-            F, Fd = self._node(model, w)
-            rd = jnp.sqrt(model.w2 * hn / cost_scale) * Fd
-            return m_j * jnp.vdot(r_j, rd) - 0.5 * hn * jnp.vdot(mu_j, F)
+        def dyn(w, mu_j):
+            return jnp.vdot(mu_j, self.xdot(model, w[:s], w[s:n]))
 
-        y = jnp.concatenate([W / scale[None], jnp.broadcast_to(T / T_scale, (nodes + 1, 1))], axis=1)
-        H = jax.vmap(jax.hessian(node))(y, rd_now, mu, mult)
-        D, e = H[:, :n, :n], H[:, :n, n]
-        return D, jnp.zeros((nodes, n, n), W.dtype), e, jnp.sum(H[:, n, n])
+        def dis_r(w, r_j):
+            return jnp.vdot(r_j, dis(w[:s], w[s:n]))
+
+        def node(w, r_j, mu_j, m_j):
+            Hf = jax.hessian(lambda v: dyn(w.at[idx].set(v), mu_j))(w[idx])
+            Hd = jax.hessian(lambda v: dis_r(w.at[pf].set(v), r_j))(w[pf])
+            H = (jnp.zeros((n, n), W.dtype).at[idx[:, None], idx[None, :]].set(-0.5 * T / nodes * Hf)
+                 .at[pf[:, None], pf[None, :]].add(m_j * a * Hd))
+            e = m_j * a / (2 * T) * jax.grad(dis_r)(w, r_j) - jax.grad(dyn)(w, mu_j) / (2 * nodes)
+            return H, e, -m_j * a / (4 * T**2) * dis_r(w, r_j)
+
+        H, e, cTT = jax.vmap(node)(W, r_now, mu, mult)
+        D = H * scale[None, :, None] * scale[None, None, :]
+        return D, jnp.zeros((nodes, n, n), W.dtype), e * scale[None] * T_scale, jnp.sum(cTT) * T_scale**2

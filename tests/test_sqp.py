@@ -1,0 +1,136 @@
+"""``SolverOptions(algorithm="sqp")`` (jaxdetumble/sqp.py) against CasADi + IPOPT, its own
+optimality conditions, the augmented-Lagrangian solver, and its failure modes."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdetumble as jd
+from benchmarks.ipopt_reference import IpoptReference
+from jaxdetumble import nlp as _nlp
+from jaxdetumble import solver as _solver
+from jaxdetumble import sqp
+from jaxdetumble.batch import Problems
+from test_solver import _variants, assert_kkt
+
+N = 20
+SQP = jd.SolverOptions(algorithm="sqp")
+CASES = ["paper", "time-weighted", "anisotropic", "fast-tumble", "degenerate"]
+
+
+@pytest.fixture(scope="module")
+def variants():
+    return _variants(jd.load_scenario("paper"), jd.load_scenario("time-weighted"))
+
+
+@pytest.fixture(scope="module")
+def solved(variants):
+    fixed, free = IpoptReference(nodes=N), IpoptReference(nodes=N, free_time=True)
+    out = {}
+    for name in CASES:
+        sc = variants[name]
+        ref = (free if sc.T is None else fixed).solve(sc)
+        out[name] = (sc, jd.solve(sc, nodes=N, options=SQP), ref)
+    return out
+
+
+@pytest.mark.parametrize("case", CASES)
+def test_matches_ipopt(solved, case):
+    sc, sol, ref = solved[case]
+    assert ref.success, ref.return_status
+    assert bool(sol.converged), sol.message
+    assert abs(float(sol.cost) - ref.cost) <= 1e-6 * abs(ref.cost), (float(sol.cost), ref.cost)
+    assert np.max(np.abs(np.asarray(sol.states) - ref.states)) <= 1e-5
+    assert abs(float(sol.T) - ref.T) <= 1e-5 * ref.T
+    assert float(sol.stats.max_defect) <= 1e-10
+
+
+@pytest.mark.parametrize("case", ["paper", "fast-tumble", "degenerate"])
+def test_kkt_conditions(solved, case):
+    sc, sol, _ = solved[case]
+    assert_kkt(sc, sol, N, touches_upper_x=(case == "paper"))
+
+
+def test_multipliers_are_the_sqp_multipliers(solved):
+    """No penalty term: the state reports rho = 0, so the multipliers handed to the implicit
+    derivatives are the SQP's own (the Lagrangian gradient vanishes with them)."""
+    sc, sol, _ = solved["paper"]
+    assert float(sol.stats.penalty) == 0.0
+    assert float(sol.stats.stationarity) <= SQP.stationarity_tol
+
+
+def test_converges_where_gauss_newton_is_linear(solved, variants):
+    """The degenerate case (a bound position arc, a nearly singular reduced Hessian): the
+    augmented Lagrangian's Gauss-Newton steps converge linearly (here not within their 500
+    steps); the SQP with the exact Hessian of the Lagrangian takes about IPOPT's iteration
+    count."""
+    _, sol, ref = solved["degenerate"]
+    gn = jd.solve(variants["degenerate"], nodes=N)
+    assert bool(sol.converged)
+    assert int(sol.stats.gn_iterations) <= 2 * max(ref.iterations, 10)
+    assert int(gn.stats.gn_iterations) > 5 * int(sol.stats.gn_iterations)
+
+
+def test_batch_equals_one_by_one_and_isolates_bad_elements(solved, variants):
+    """The queue schedule with a host tail, one non-finite element: the others converge to the
+    single solves' iterates."""
+    sc = variants["paper"]
+    X0 = np.array(jd.sample_initial_states(sc, 4, 11))
+    X0[1] = np.nan
+    batch = jd.solve_batch(sc, X0, nodes=N, options=SQP, schedule="queue", chunk_size=4, width=2,
+                           host_tail=1)
+    assert batch.statuses[1] == jd.Status.NON_FINITE
+    problems = Problems(sc, X0)
+    for i in (0, 2, 3):
+        one = jd.solve(problems.element(i), nodes=N, options=SQP)
+        assert batch.statuses[i] == jd.Status.CONVERGED
+        assert int(batch.stats.gn_iterations[i]) == int(one.stats.gn_iterations)
+        np.testing.assert_allclose(np.asarray(batch.cost[i]), np.asarray(one.cost), rtol=1e-12)
+
+
+def test_iteration_limit_is_reported(variants):
+    sol = jd.solve(variants["fast-tumble"], nodes=N,
+                   options=jd.SolverOptions(algorithm="sqp", max_iterations=3))
+    assert sol.status_enum == jd.Status.MAX_ITERATIONS and not bool(sol.converged)
+    assert "iteration" in sol.message.lower()
+
+
+@pytest.mark.parametrize("name, attitude", [("time-weighted", "euler"), ("time-weighted", "quaternion")])
+def test_node_curvature_equals_interval_curvature(name, attitude):
+    """Trapezoidal's node-wise second-order terms (over the attitude form's
+    ``curvature_indices`` only) against the full Hessians of the interval function (an
+    independent computation), with a free T (its border and corner too), for both forms."""
+    sc = jd.load_scenario(name)
+    nlp = _nlp.build_nlp(sc, "trapezoidal", 6, attitude)
+    Z, zT = _nlp.initial_guess(nlp, sc)
+    Z = Z + 0.01 * jax.random.normal(jax.random.key(0), Z.shape)
+    lam = jax.random.normal(jax.random.key(1), (6, nlp.transcription.state_dim))
+
+    @jax.jit
+    def both(Z, zT, lam):
+        d = _nlp.local_model(nlp, Z, zT)
+        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam)
+
+    ref, got = both(Z, zT, lam)
+    for a, b in zip(ref, got):
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(ref[0]))))
+    assert float(jnp.max(jnp.abs(ref[0]))) > 0.1  # the terms are not trivially zero
+
+
+def test_infeasible_problem_is_reported(variants):
+    """10 kg m/s of momentum cannot be removed with 0.01 N in 10 s."""
+    paper = variants["paper"]
+    bad = paper.replace(u_lower=paper.u_lower.at[:3].set(-0.01), u_upper=paper.u_upper.at[:3].set(0.01))
+    sol = jd.solve(bad, nodes=N, options=SQP)
+    assert sol.status_enum == jd.Status.INFEASIBLE, sol.message
+    assert "infeasible" in sol.message and float(sol.stats.max_defect) > 1e-3
+
+
+@pytest.mark.parametrize("field, value", [("algorithm", "newton"), ("sqp_rho", 0.0),
+                                          ("sqp_barrier_tol_factor", -1.0)])
+def test_bad_options_raise(field, value):
+    with pytest.raises(ValueError, match=field):
+        jd.SolverOptions(**{field: value})
