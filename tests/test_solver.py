@@ -105,7 +105,12 @@ def solved(paper, time_weighted, ipopt_fixed, ipopt_free):
 
 @pytest.mark.parametrize("case", CASES)
 def test_matches_ipopt(solved, case):
-    sc, sol, ref = solved[case]
+    _, sol, ref = solved[case]
+    assert_matches_ipopt(sol, ref)
+
+
+def assert_matches_ipopt(sol, ref):
+    """Both converged, to the same cost (1e-6 relative), trajectory (1e-5) and T."""
     assert ref.success, ref.return_status
     assert bool(sol.converged), sol.message
     assert abs(float(sol.cost) - ref.cost) <= 1e-6 * abs(ref.cost), (float(sol.cost), ref.cost)

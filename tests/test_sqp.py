@@ -14,7 +14,7 @@ from jaxdetumble import nlp as _nlp
 from jaxdetumble import solver as _solver
 from jaxdetumble import sqp
 from jaxdetumble.batch import Problems
-from test_solver import _variants, assert_kkt
+from test_solver import _variants, assert_kkt, assert_matches_ipopt
 
 N = 20
 SQP = jd.SolverOptions(algorithm="sqp")
@@ -39,12 +39,8 @@ def solved(variants):
 
 @pytest.mark.parametrize("case", CASES)
 def test_matches_ipopt(solved, case):
-    sc, sol, ref = solved[case]
-    assert ref.success, ref.return_status
-    assert bool(sol.converged), sol.message
-    assert abs(float(sol.cost) - ref.cost) <= 1e-6 * abs(ref.cost), (float(sol.cost), ref.cost)
-    assert np.max(np.abs(np.asarray(sol.states) - ref.states)) <= 1e-5
-    assert abs(float(sol.T) - ref.T) <= 1e-5 * ref.T
+    _, sol, ref = solved[case]
+    assert_matches_ipopt(sol, ref)
     assert float(sol.stats.max_defect) <= 1e-10
 
 
