@@ -169,8 +169,8 @@ def test_report_names_every_failure(tmp_path):
 
 
 def test_solver_flags_reach_the_solver(tmp_path, monkeypatch, capsys):
-    """--hessian and --max-iterations become the study's SolverOptions (nothing else changes);
-    an unknown Hessian is refused by the parser, naming the choices."""
+    """--hessian, --algorithm and --max-iterations become the study's SolverOptions (nothing
+    else changes); an unknown Hessian or algorithm is refused by the parser, naming the choices."""
     seen = {}
 
     def fake_study(scenario, n, seed, **kw):
@@ -181,8 +181,13 @@ def test_solver_flags_reach_the_solver(tmp_path, monkeypatch, capsys):
     assert cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--hessian", "auto",
                      "--max-iterations", "7"] + ARGS) == 0
     assert seen["options"] == jd.SolverOptions(hessian="auto", max_iterations=7)
+    assert cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--algorithm", "sqp"] + ARGS) == 0
+    assert seen["options"] == jd.SolverOptions(algorithm="sqp")
     assert cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path)] + ARGS) == 0
     assert seen["options"] == jd.SolverOptions()
     with pytest.raises(SystemExit):
         cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--hessian", "newton"] + ARGS)
     assert "'gauss-newton', 'exact', 'auto'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--algorithm", "ipopt"] + ARGS)
+    assert "'augmented-lagrangian', 'sqp'" in capsys.readouterr().err

@@ -116,6 +116,19 @@ def test_node_curvature_equals_interval_curvature(name, attitude):
     assert float(jnp.max(jnp.abs(ref[0]))) > 0.1  # the terms are not trivially zero
 
 
+def test_gradient_of_the_optimum_matches_finite_differences(variants):
+    """``jax.grad`` through an SQP solve (the implicit derivatives of :mod:`jaxdetumble.implicit`
+    with the SQP's multipliers) against central differences of re-solves."""
+    sc = variants["paper"]
+
+    def cost(v0x):
+        return jd.solve(sc.replace(v0=sc.v0.at[0].set(v0x)), nodes=N, options=SQP).cost
+
+    v, h = float(sc.v0[0]), 1e-4
+    fd = (float(cost(v + h)) - float(cost(v - h))) / (2 * h)
+    np.testing.assert_allclose(float(jax.grad(cost)(sc.v0[0])), fd, rtol=1e-6)
+
+
 def test_infeasible_problem_is_reported(variants):
     """10 kg m/s of momentum cannot be removed with 0.01 N in 10 s."""
     paper = variants["paper"]
