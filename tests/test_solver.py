@@ -308,7 +308,6 @@ def test_vmap_equals_one_by_one_and_isolates_bad_elements(paper):
     scs = [paper, paper.replace(v0=jnp.array([0.05, -0.1, 0.02])),
            paper.replace(omega0=jnp.array([-0.06, 0.02, 0.07]))]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *scs)
-    batch = jax.tree.map(lambda a: a, batch)
     leaves, tree = jax.tree_util.tree_flatten(batch)
     poisoned = [jnp.asarray(l).at[1].set(jnp.nan) if l is batch.v0 else l for l in leaves]
     poisoned = jax.tree_util.tree_unflatten(tree, poisoned)
