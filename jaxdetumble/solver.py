@@ -33,6 +33,9 @@ construction), and the KKT error of the original problem -- Lagrangian gradient
 ``|g - z_l + z_u|_inf`` and complementarity ``max (z - l) z_l, (u - z) z_u`` -- is at most
 ``stationarity_tol`` (scaled variables, objective normalised by the initial guess's cost).
 
+``SolverOptions(algorithm="sqp")`` replaces the step by :func:`jaxdetumble.sqp.step` (the defects
+kept as constraints of every step) on the same state, barrier and solves.
+
 The loop is one ``lax.while_loop`` over the named :class:`SolverState`; there is no Python
 control flow on traced values, so ``vmap`` over problems works and each element keeps its status.
 """
@@ -66,7 +69,8 @@ class SolverOptions:
     max_iterations: int | None = None
     # "augmented-lagrangian" (this module) or "sqp" (jaxdetumble/sqp.py: the defects kept as
     # constraints of every step, the exact Hessian of the Lagrangian, a filter line search; on the
-    # default Monte-Carlo distribution 15.2 steps a problem against 22.8, benchmarks/RESULTS.md).
+    # default Monte-Carlo distribution 15.1 steps a problem against 25.5 and 10000/10000
+    # converged against 9993 (10,000 samples, benchmarks/RESULTS.md session 17).
     algorithm: str = "augmented-lagrangian"
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
