@@ -69,7 +69,7 @@ class SolverOptions:
     max_iterations: int | None = None
     # "augmented-lagrangian" (this module) or "sqp" (jaxdetumble/sqp.py: the defects kept as
     # constraints of every step, the exact Hessian of the Lagrangian, a filter line search; on the
-    # default Monte-Carlo distribution 15.1 steps a problem against 25.5 and 10000/10000
+    # default Monte-Carlo distribution 12.5 steps a problem against 25.5 and 10000/10000
     # converged against 9993 (10,000 samples, benchmarks/RESULTS.md session 17).
     algorithm: str = "augmented-lagrangian"
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
@@ -116,8 +116,10 @@ class SolverOptions:
     interior_push: float = 1e-2  # initial distance from the bounds (scaled units)
     # algorithm="sqp": the KKT system's regularisation (J^T J's weight; the exact KKT step as it
     # grows) and the barrier problem's tolerance, this times beta, before beta falls.
-    sqp_rho: float = 1e6
-    sqp_barrier_tol_factor: float = 10.0
+    # (1e8 and 100: on 10,000 samples 12.5 steps a problem against 15.1 with 1e6 and 10, and
+    # optima nearer the augmented Lagrangian's; benchmarks/RESULTS.md session 17.)
+    sqp_rho: float = 1e8
+    sqp_barrier_tol_factor: float = 100.0
     debug: bool = False
 
     def __post_init__(self):

@@ -22,7 +22,7 @@ augmented Lagrangian whose multipliers change only between inner problems:
   falls. Multipliers move with the primal step length.
 - Barrier: ``beta`` falls (``min(0.2 beta, beta^1.5)``, to ``beta_min``) once the barrier
   problem's KKT error, defects included, is at most ``sqp_barrier_tol_factor * beta`` (IPOPT's
-  monotone rule).
+  monotone rule, with a looser factor than IPOPT's 10: 100 by default).
 
 Why (benchmarks/RESULTS.md, session 17): Gauss-Newton leaves out the defects' curvature
 ``lam^T d2c``, which near the active position bounds is large; the augmented Lagrangian's exact
