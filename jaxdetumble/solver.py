@@ -323,6 +323,55 @@ def _box_init(z, lo, hi, beta, push):
     return Box(z, zl, zu)
 
 
+def _sigma(box: Box, lo, hi):
+    """The barrier's diagonal ``Sigma`` parts ``z_l / (z - l)``, ``z_u / (u - z)`` (0 where fixed)."""
+    free = hi > lo
+    return (jnp.where(free, box.zl / jnp.where(free, box.z - lo, 1.0), 0.0),
+            jnp.where(free, box.zu / jnp.where(free, hi - box.z, 1.0), 0.0))
+
+
+def _masked_blocks(D, O, diag, free):
+    """The step's block-tridiagonal matrix: fixed variables' rows and columns replaced by the
+    identity, ``diag`` (Sigma + damping) added."""
+    return (free[:, :, None] * D * free[:, None, :] + jax.vmap(jnp.diag)(diag),
+            free[:-1, :, None] * O * free[1:, None, :])
+
+
+def _barrier_gradient_T(T: Box, g, lo, hi, beta):
+    return g - beta / (T.z - lo) + beta / (hi - T.z)
+
+
+def _newton_solve(nlp: NLP, opts, s, Dm, Om, e, cTT, free, bgZ, gT, beta):
+    """The damped primal-dual Newton step of the barrier problem (bordered by T when it is free),
+    zero where the factorisation failed: ``(dZ, dT, ok, bgT, sigma_T)`` with T's barrier
+    gradient and Sigma parts (zeros and None for a fixed T)."""
+    if nlp.free_time:
+        sig_T = (s.T.zl / (s.T.z - nlp.T_lower), s.T.zu / (nlp.T_upper - s.T.z))
+        bgT = _barrier_gradient_T(s.T, gT, nlp.T_lower, nlp.T_upper, beta)
+        dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sig_T[0] + sig_T[1] + s.mu, -bgZ, -bgT,
+                                           opts.linear_solver, opts.kernel)
+    else:
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel)
+        dT, bgT, sig_T = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z), None
+    return jnp.where(ok, dZ, 0.0), jnp.where(ok, dT, 0.0), ok, bgT, sig_T
+
+
+def _bound_update(nlp: NLP, s, Zt, zTt, dZ, dT, beta, tau, sig_Z, sig_T):
+    """The new primal points ``Zt, zTt`` with their bound multipliers: the multipliers' Newton
+    step with its own fraction-to-the-boundary length, then IPOPT's safeguard."""
+    lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
+    dzlZ, dzuZ = _dual_step(s.Z, dZ, lZ, uZ, beta, *sig_Z)
+    if sig_T is not None:
+        dzlT, dzuT = _dual_step(s.T, dT, lT, uT, beta, *sig_T)
+    else:
+        dzlT = dzuT = jnp.zeros_like(s.T.z)
+    pos = lambda z, dz: jnp.min(jnp.where(dz < 0, -tau * z / jnp.where(dz < 0, dz, -1.0), 1.0))
+    alpha_d = jnp.minimum(1.0, jnp.minimum(jnp.minimum(pos(s.Z.zl, dzlZ), pos(s.Z.zu, dzuZ)),
+                                          jnp.minimum(pos(s.T.zl, dzlT), pos(s.T.zu, dzuT))))
+    return (_reset_duals(Box(Zt, s.Z.zl + alpha_d * dzlZ, s.Z.zu + alpha_d * dzuZ), lZ, uZ, beta),
+            _reset_duals(Box(zTt, s.T.zl + alpha_d * dzlT, s.T.zu + alpha_d * dzuT), lT, uT, beta))
+
+
 def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
     from jaxdetumble.sqp import empty_filter
 
@@ -385,27 +434,16 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     # Damped primal-dual Newton step on the barrier problem.
     gZ, gT = _gradient(nlp, d, lam, rho)
     D, O, e, cTT = _hessian(nlp, opts, d, s.Z.z, s.T.z, lam, rho, exact)
-    sigZ_l = jnp.where(uZ > lZ, s.Z.zl / jnp.where(uZ > lZ, s.Z.z - lZ, 1.0), 0.0)
-    sigZ_u = jnp.where(uZ > lZ, s.Z.zu / jnp.where(uZ > lZ, uZ - s.Z.z, 1.0), 0.0)
+    sig_Z = _sigma(s.Z, lZ, uZ)
     fixed = (uZ <= lZ).astype(D.dtype)
     free = 1.0 - fixed
-    diag = sigZ_l + sigZ_u + s.mu * free + fixed
+    diag = sig_Z[0] + sig_Z[1] + s.mu * free + fixed
     if _least_squares(opts, d):  # the fused kernel forms the blocks from J's rows itself
         Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag), None
     else:
-        Dm = free[:, :, None] * D * free[:, None, :] + jax.vmap(jnp.diag)(diag)
-        Om = free[:-1, :, None] * O * free[1:, None, :]
+        Dm, Om = _masked_blocks(D, O, diag, free)
     bgZ = _barrier_gradient(s.Z, gZ, lZ, uZ, beta)
-    if nlp.free_time:
-        sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
-        bgT = gT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
-        dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
-                                           opts.linear_solver, opts.kernel)
-    else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel)
-        dT, bgT = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z)
-    dZ = jnp.where(ok, dZ, 0.0)
-    dT = jnp.where(ok, dT, 0.0)
+    dZ, dT, ok, bgT, sig_T = _newton_solve(nlp, opts, s, Dm, Om, e, cTT, free, bgZ, gT, beta)
     tau = jnp.clip(1.0 - beta, 0.99, 0.995)
     alpha = jnp.minimum(_max_step(s.Z.z, dZ, lZ, uZ, tau), _max_step(s.T.z, dT, lT, uT, tau))
 
@@ -446,16 +484,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         mu = jnp.where(back, s.mu, mu)
 
     # Bound multipliers: Newton step with their own fraction-to-the-boundary length.
-    dzlZ, dzuZ = _dual_step(s.Z, dZ, lZ, uZ, beta, sigZ_l, sigZ_u)
-    if nlp.free_time:
-        dzlT, dzuT = _dual_step(s.T, dT, lT, uT, beta, sigT_l, sigT_u)
-    else:
-        dzlT = dzuT = jnp.zeros_like(s.T.z)
-    pos = lambda z, dz: jnp.min(jnp.where(dz < 0, -tau * z / jnp.where(dz < 0, dz, -1.0), 1.0))
-    alpha_d = jnp.minimum(1.0, jnp.minimum(jnp.minimum(pos(s.Z.zl, dzlZ), pos(s.Z.zu, dzuZ)),
-                                          jnp.minimum(pos(s.T.zl, dzlT), pos(s.T.zu, dzuT))))
-    Z_new = _reset_duals(Box(Zt, s.Z.zl + alpha_d * dzlZ, s.Z.zu + alpha_d * dzuZ), lZ, uZ, beta)
-    T_new = _reset_duals(Box(zTt, s.T.zl + alpha_d * dzlT, s.T.zu + alpha_d * dzuT), lT, uT, beta)
+    Z_new, T_new = _bound_update(nlp, s, Zt, zTt, dZ, dT, beta, tau, sig_Z, sig_T)
 
     status = jnp.select(
         [~finite, converged, infeasible, stalled, s.steps + 1 >= opts.iteration_limit(nlp.free_time)],

@@ -109,27 +109,16 @@ def step(nlp: NLP, opts, s):
     D, O, e, cTT = d.normal(rho)
     cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam)
     D, O, e, cTT = D + cD, O + cO, e + ce, cTT + cc
-    free_b = uZ > lZ
-    sigZ_l = jnp.where(free_b, s.Z.zl / jnp.where(free_b, s.Z.z - lZ, 1.0), 0.0)
-    sigZ_u = jnp.where(free_b, s.Z.zu / jnp.where(free_b, uZ - s.Z.z, 1.0), 0.0)
-    fixed = (~free_b).astype(D.dtype)
+    sig_Z = S._sigma(s.Z, lZ, uZ)
+    fixed = (uZ <= lZ).astype(D.dtype)
     free = 1.0 - fixed
-    Dm = free[:, :, None] * D * free[:, None, :] + jax.vmap(jnp.diag)(sigZ_l + sigZ_u + s.mu * free + fixed)
-    Om = free[:-1, :, None] * O * free[1:, None, :]
+    Dm, Om = S._masked_blocks(D, O, sig_Z[0] + sig_Z[1] + s.mu * free + fixed, free)
     aZ, aT = S._gradient(nlp, d, s.lam, rho)
     bgZ = S._barrier_gradient(s.Z, aZ, lZ, uZ, beta)
+    dZ, dT, ok, _, sig_T = S._newton_solve(nlp, opts, s, Dm, Om, e, cTT, free, bgZ, aT, beta)
     fZ, fT = S._gradient(nlp, d, zero_lam, 0.0)  # gradient of phi's objective part
     fbZ = S._barrier_gradient(s.Z, fZ, lZ, uZ, beta)
-    if nlp.free_time:
-        sigT_l, sigT_u = s.T.zl / (s.T.z - lT), s.T.zu / (uT - s.T.z)
-        bgT = aT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
-        fbT = fT - beta / (s.T.z - lT) + beta / (uT - s.T.z)
-        dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sigT_l + sigT_u + s.mu, -bgZ, -bgT,
-                                           opts.linear_solver, opts.kernel)
-    else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel)
-        dT = fbT = jnp.zeros_like(s.T.z)
-    dZ, dT = jnp.where(ok, dZ, 0.0), jnp.where(ok, dT, 0.0)
+    fbT = S._barrier_gradient_T(s.T, fT, lT, uT, beta) if nlp.free_time else jnp.zeros_like(s.T.z)
     dlam = rho * _linearised_defects(d, dZ, dT)
     tau = jnp.clip(1.0 - beta, 0.99, 0.995)
     alpha_max = jnp.minimum(S._max_step(s.Z.z, dZ, lZ, uZ, tau), S._max_step(s.T.z, dT, lT, uT, tau))
@@ -174,16 +163,8 @@ def step(nlp: NLP, opts, s):
     # Stalled far from feasibility: the linearised defects could not be reduced within the box.
     infeasible = stalled & (cmax > INFEASIBLE_DEFECT)
 
-    dzlZ, dzuZ = S._dual_step(s.Z, dZ, lZ, uZ, beta, sigZ_l, sigZ_u)
-    if nlp.free_time:
-        dzlT, dzuT = S._dual_step(s.T, dT, lT, uT, beta, sigT_l, sigT_u)
-    else:
-        dzlT = dzuT = jnp.zeros_like(s.T.z)
-    pos = lambda z, dz: jnp.min(jnp.where(dz < 0, -tau * z / jnp.where(dz < 0, dz, -1.0), 1.0))
-    alpha_d = jnp.minimum(1.0, jnp.minimum(jnp.minimum(pos(s.Z.zl, dzlZ), pos(s.Z.zu, dzuZ)),
-                                          jnp.minimum(pos(s.T.zl, dzlT), pos(s.T.zu, dzuT))))
-    Z_new = S._reset_duals(S.Box(s.Z.z + alpha * dZ, s.Z.zl + alpha_d * dzlZ, s.Z.zu + alpha_d * dzuZ), lZ, uZ, beta)
-    T_new = S._reset_duals(S.Box(s.T.z + alpha * dT, s.T.zl + alpha_d * dzlT, s.T.zu + alpha_d * dzuT), lT, uT, beta)
+    Z_new, T_new = S._bound_update(nlp, s, s.Z.z + alpha * dZ, s.T.z + alpha * dT, dZ, dT, beta, tau,
+                                   sig_Z, sig_T)
     lam_new = jnp.clip(s.lam + alpha * dlam, -opts.multiplier_max, opts.multiplier_max)
 
     status = jnp.select(
