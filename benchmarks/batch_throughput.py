@@ -74,6 +74,9 @@ def _parse(argv):
                          "iterative refinement (off by default)")
     ap.add_argument("--kernel-stored-blocks", action="store_true",
                     help="SolverOptions.kernel_least_squares=False: the blocks formed by XLA and stored")
+    ap.add_argument("--sqp-written-out", action="store_true",
+                    help="SolverOptions.sqp_written_out=True: the SQP's curvature from the "
+                         "written-out dynamics (fewer bytes)")
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
@@ -135,7 +138,8 @@ def _options(jaxdetumble, args):
     chosen = {k: v for k, v in (("algorithm", args.algorithm), ("hessian", args.hessian), ("linear_solver", args.linear_solver),
                                 ("kernel_warps", args.kernel_warps),
                                 ("kernel_refine", True if args.kernel_refine else None),
-                                ("kernel_least_squares", False if args.kernel_stored_blocks else None))
+                                ("kernel_least_squares", False if args.kernel_stored_blocks else None),
+                                ("sqp_written_out", True if args.sqp_written_out else None))
               if v is not None}
     return jaxdetumble.SolverOptions(**chosen)
 

@@ -45,9 +45,10 @@
 #                                     at B = 4000, the queue at B = 10,000 from J's rows and from
 #                                     stored blocks
 #   bash benchmarks/gpu_run.sh sqp    SolverOptions(algorithm="sqp") against the augmented
-#                                     Lagrangian: the queue at B = 10,000 with each (the SQP
-#                                     first), then B = 100,000 (one memory-sized chunk) with the
-#                                     SQP (about 6 minutes; not run yet: session 17 got no machine)
+#                                     Lagrangian: the queue at B = 10,000 with the SQP (matrix
+#                                     and written-out curvature, sqp_written_out) and with the
+#                                     augmented Lagrangian, then B = 100,000 (one memory-sized
+#                                     chunk) with the faster SQP (about 8 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -81,12 +82,14 @@ if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short devi
   fused_step 100 1 4000 && bt 150 queue_fused queue --linear-solver fused --no-ceilings
   ls -la "$OUT"; exit 0
 fi
-if [ "$PART" = sqp ]; then  # the SQP algorithm against the augmented Lagrangian (about 6 minutes)
-  bt 130 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
-  bt 100 queue_al queue --no-ceilings --no-flops
-  echo "== B=100000 sqp $(date -u +%T)" >> "$LOG"
-  timeout 170 python3 -m benchmarks.batch_throughput --device gpu --batch-sizes 100000 --schedules queue \
-    --chunk-size 0 --repeats 0 --ipopt-samples 0 --algorithm sqp --no-ceilings --no-flops \
+if [ "$PART" = sqp ]; then  # the SQP algorithm against the augmented Lagrangian (about 8 minutes)
+  bt 110 queue_sqp queue --algorithm sqp --no-ceilings --no-flops; rm=$(rate)
+  bt 110 queue_sqp_wo queue --algorithm sqp --sqp-written-out --no-ceilings --no-flops; rw=$(rate)
+  bt 90 queue_al queue --no-ceilings --no-flops
+  wo=""; python3 -c "import sys; sys.exit(float('${rw:-0}') <= float('${rm:-0}'))" && wo=--sqp-written-out
+  echo "== B=100000 sqp '$wo' $(date -u +%T)" >> "$LOG"
+  timeout 150 python3 -m benchmarks.batch_throughput --device gpu --batch-sizes 100000 --schedules queue \
+    --chunk-size 0 --repeats 0 --ipopt-samples 0 --algorithm sqp $wo --no-ceilings --no-flops \
     --results "$OUT/queue_sqp_100k.md" >> "$LOG" 2>&1
   ls -la "$OUT"; exit 0
 fi

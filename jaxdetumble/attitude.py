@@ -68,12 +68,20 @@ class EulerAttitude:
 
     name: str = "euler"
     state_dim: int = dynamics.STATE_DIM
-    # Where in a node block [x, u] the dynamics are nonlinear (psi, psidot, tau): the only
-    # rows and columns of their second derivatives (Trapezoidal.curvature).
-    curvature_indices: tuple = (3, 4, 5, 9, 10, 11, 15, 16, 17)
+    # The variables of a node block [x, u] the dynamics are nonlinear in (psi, psidot): xdot is
+    # affine in the others jointly (tau enters through N^-1 I_w^-1 tau), so every nonzero second
+    # derivative has one of these in it (Trapezoidal.curvature).
+    nonlinear_indices: tuple = (3, 4, 5, 9, 10, 11)
 
     def state_derivative(self, x, u, model):
         return dynamics.state_derivative(x, u, model.mass, model.inertia)
+
+    def state_derivative_written_out(self, x, u, model):
+        """:meth:`state_derivative` with ``psiddot`` written out entry by entry
+        (:func:`jaxdetumble.dynamics.euler_acceleration_written_out`)."""
+        PSI, V, PSIDOT = dynamics.PSI, dynamics.V, dynamics.PSIDOT
+        acc = dynamics.euler_acceleration_written_out(x[PSI], x[PSIDOT], u[3:], model.inertia)
+        return jnp.concatenate([x[V], x[PSIDOT], u[:3] / model.mass, acc])
 
     def state_derivative_jacobian(self, x, u, model):
         """``(xdot, d xdot / d[x, u])``, mostly written out (:mod:`jaxdetumble.dynamics`)."""
@@ -132,8 +140,8 @@ class QuaternionAttitude:
 
     name: str = "quaternion"
     state_dim: int = qd.STATE_DIM
-    # Where the dynamics are nonlinear (q, omega, tau; tau through I_w(q)^-1).
-    curvature_indices: tuple = (3, 4, 5, 6, 10, 11, 12, 16, 17, 18)
+    # The variables the dynamics are nonlinear in (q, omega; tau enters through I_w(q)^-1 tau).
+    nonlinear_indices: tuple = (3, 4, 5, 6, 10, 11, 12)
 
     def state_derivative(self, x, u, model):
         return qd.state_derivative(x, u, model.mass, model.inertia, model.attitude0)

@@ -15,11 +15,16 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from jaxdetumble import small3 as s3
 from jaxdetumble.rotations import (
+    rate_entries,
+    rate_inv_entries,
     rate_matrix,
     rate_matrix_dot,
     rate_matrix_inv,
     rate_matrix_partials,
+    rate_partials_entries,
+    rotation_entries,
     rotation_matrix,
     skew,
 )
@@ -66,6 +71,23 @@ def euler_acceleration(psi, psidot, tau, inertia):
     omega = rate_matrix(psi) @ psidot
     omegadot = angular_acceleration(psi, omega, tau, inertia)
     return rate_matrix_inv(psi) @ (omegadot - rate_matrix_dot(psi, psidot) @ psidot)
+
+
+def euler_acceleration_written_out(psi, psidot, tau, inertia):
+    """:func:`euler_acceleration` with every 3 x 3 product written out entry by entry
+    (:mod:`jaxdetumble.small3`): under ``vmap`` (and its derivatives under ``jax.jacfwd``) it is
+    elementwise arithmetic over the batch, with no small batched matrix products, so XLA fuses
+    it into a few elementwise kernels that move far fewer bytes (the SQP's curvature on a GPU,
+    ``SolverOptions.written_out_curvature``). Same values to rounding (tests/test_dynamics.py)."""
+    psi, psidot, tau, I = s3.vec(psi), s3.vec(psidot), s3.vec(tau), s3.mat(inertia)
+    R, N_inv = rotation_entries(psi), rate_inv_entries(psi)
+    dN_da, dN_db = rate_partials_entries(psi)
+    R_T = s3.transpose(R)
+    I_w, I_w_inv = s3.mm(s3.mm(R, I), R_T), s3.mm(s3.mm(R, s3.inv(I)), R_T)
+    omega = s3.mv(rate_entries(psi), psidot)
+    Ndot = tuple(tuple(a * psidot[0] + b * psidot[1] for a, b in zip(ra, rb)) for ra, rb in zip(dN_da, dN_db))
+    rhs = s3.sub(s3.mv(I_w_inv, s3.sub(tau, s3.cross(omega, s3.mv(I_w, omega)))), s3.mv(Ndot, psidot))
+    return jnp.stack(s3.mv(N_inv, rhs))
 
 
 @jax.jit

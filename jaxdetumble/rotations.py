@@ -40,34 +40,60 @@ def rotation_matrix(psi):
     return rot_z(psi[0]) @ rot_y(psi[1]) @ rot_x(psi[2])
 
 
+def _trig(psi):
+    return jnp.sin(psi[0]), jnp.cos(psi[0]), jnp.sin(psi[1]), jnp.cos(psi[1])
+
+
+def _array(entries, like):
+    """Nested tuples of entries (arrays or Python floats) -> a (3, 3) array."""
+    z = jnp.zeros_like(like)
+    return jnp.array([[z + e for e in row] for row in entries])
+
+
+def rotation_entries(psi):
+    """R of :func:`rotation_matrix` written out, as nested tuples (:mod:`jaxdetumble.small3`)."""
+    sa, ca, sb, cb = _trig(psi)
+    sg, cg = jnp.sin(psi[2]), jnp.cos(psi[2])
+    return ((ca * cb, ca * sb * sg - sa * cg, ca * sb * cg + sa * sg),
+            (sa * cb, sa * sb * sg + ca * cg, sa * sb * cg - ca * sg),
+            (-sb, cb * sg, cb * cg))
+
+
+def rate_entries(psi):
+    """N(psi) as nested tuples."""
+    sa, ca, sb, cb = _trig(psi)
+    return (0.0, -sa, ca * cb), (0.0, ca, sa * cb), (1.0, 0.0, -sb)
+
+
+def rate_inv_entries(psi):
+    """N(psi)^-1 as nested tuples."""
+    sa, ca, sb, cb = _trig(psi)
+    return (ca * sb / cb, sa * sb / cb, 1.0), (-sa, ca, 0.0), (ca / cb, sa / cb, 0.0)
+
+
+def rate_partials_entries(psi):
+    """(dN/dalpha, dN/dbeta) as nested tuples."""
+    sa, ca, sb, cb = _trig(psi)
+    dN_da = (0.0, -ca, -sa * cb), (0.0, -sa, ca * cb), (0.0, 0.0, 0.0)
+    dN_db = (0.0, 0.0, -ca * sb), (0.0, 0.0, -sa * sb), (0.0, 0.0, -cb)
+    return dN_da, dN_db
+
+
 @jax.jit
 def rate_matrix(psi):
     """N(psi) of paper eq. 8: omega (inertial) = N(psi) psidot."""
-    sa, ca = jnp.sin(psi[0]), jnp.cos(psi[0])
-    sb, cb = jnp.sin(psi[1]), jnp.cos(psi[1])
-    z, o = jnp.zeros_like(sa), jnp.ones_like(sa)
-    return jnp.array([[z, -sa, ca * cb], [z, ca, sa * cb], [o, z, -sb]])
+    return _array(rate_entries(psi), psi[0])
 
 
 @jax.jit
 def rate_matrix_inv(psi):
     """N(psi)^-1 of paper eq. 9 (closed form; divides by cos(beta))."""
-    sa, ca = jnp.sin(psi[0]), jnp.cos(psi[0])
-    sb, cb = jnp.sin(psi[1]), jnp.cos(psi[1])
-    z = jnp.zeros_like(sa)
-    return jnp.array(
-        [[ca * sb / cb, sa * sb / cb, 1.0 + z], [-sa, ca, z], [ca / cb, sa / cb, z]]
-    )
+    return _array(rate_inv_entries(psi), psi[0])
 
 
 def rate_matrix_partials(psi):
     """(dN/dalpha, dN/dbeta); N does not depend on gamma."""
-    sa, ca = jnp.sin(psi[0]), jnp.cos(psi[0])
-    sb, cb = jnp.sin(psi[1]), jnp.cos(psi[1])
-    z = jnp.zeros_like(sa)
-    dN_da = jnp.array([[z, -ca, -sa * cb], [z, -sa, ca * cb], [z, z, z]])
-    dN_db = jnp.array([[z, z, -ca * sb], [z, z, -sa * sb], [z, z, -cb]])
-    return dN_da, dN_db
+    return tuple(_array(d, psi[0]) for d in rate_partials_entries(psi))
 
 
 @jax.jit

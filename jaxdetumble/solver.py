@@ -120,6 +120,10 @@ class SolverOptions:
     # optima nearer the augmented Lagrangian's; benchmarks/RESULTS.md session 17.)
     sqp_rho: float = 1e8
     sqp_barrier_tol_factor: float = 100.0
+    # algorithm="sqp": the dynamics' curvature from the written-out Euler-angle dynamics
+    # (dynamics.euler_acceleration_written_out: elementwise, fewer bytes; meant for GPUs) instead
+    # of the matrix form. Same matrix to rounding; the quaternion form has only the matrix form.
+    sqp_written_out: bool = False
     debug: bool = False
 
     def __post_init__(self):
@@ -131,7 +135,7 @@ class SolverOptions:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
-        for name in ("kernel_refine", "kernel_least_squares"):
+        for name in ("kernel_refine", "kernel_least_squares", "sqp_written_out"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if self.max_iterations is not None and not self.max_iterations > 0:

@@ -68,14 +68,15 @@ def _linearised_defects(d, dZ, dT):
     return d.c + jnp.einsum("kci,ki->kc", d.Jc, dy)
 
 
-def curvature(nlp: NLP, Z, zT, r, lam):
+def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False):
     """``r^T d2r + lam^T d2c`` as block-tridiagonal ``D, O, e, corner``: node-wise where the
-    transcription gives it (trapezoidal), else by interval (``solver._curvature``)."""
+    transcription gives it (trapezoidal; ``written_out``: from the written-out dynamics where the
+    attitude form has them), else by interval (``solver._curvature``)."""
     tr = nlp.transcription
     if hasattr(tr, "curvature"):
         W, T = nlp.unscale(Z, zT)
         return tr.curvature(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale, nlp.defect_scale,
-                            nlp.cost_scale, lam)
+                            nlp.cost_scale, lam, written_out)
     return S._curvature((nlp, Z, zT, r, lam))
 
 
@@ -107,7 +108,7 @@ def step(nlp: NLP, opts, s):
     # The regularised KKT step with the exact Hessian of the Lagrangian.
     rho = opts.sqp_rho
     D, O, e, cTT = d.normal(rho)
-    cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam)
+    cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam, opts.sqp_written_out)
     D, O, e, cTT = D + cD, O + cO, e + ce, cTT + cc
     sig_Z = S._sigma(s.Z, lZ, uZ)
     fixed = (uZ <= lZ).astype(D.dtype)

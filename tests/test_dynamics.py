@@ -4,7 +4,8 @@
 - conservation of linear and angular momentum and of kinetic energy in torque-free tumbling;
 - the Euler-angle ODE against a quaternion / body-frame Euler-equation integration;
 - jax.jacfwd of the state derivative against central finite differences, and the hand-structured
-  Jacobians the trapezoidal Gauss-Newton model uses against those finite differences too;
+  Jacobians the trapezoidal Gauss-Newton model uses against those finite differences too, and the
+  written-out angular acceleration (and its Hessian) against the matrix form;
 - the disturbance (paper eq. 12) against its definition and against eq. 10.
 """
 
@@ -18,6 +19,8 @@ from jaxdetumble.dynamics import (
     disturbance,
     disturbance_from_arms,
     disturbance_jacobian,
+    euler_acceleration,
+    euler_acceleration_written_out,
     state_derivative,
     state_derivative_jacobian,
     wrench_map,
@@ -246,6 +249,26 @@ def test_structured_jacobians_against_finite_differences(inertia, seed):
     np.testing.assert_allclose(J, J_fd, rtol=1e-6, atol=1e-6 * np.max(np.abs(J)))
     JD_fd = central_jacobian(lambda w: disturbance(w[:12], w[12:]), w)
     np.testing.assert_allclose(disturbance_jacobian(x, u), JD_fd, rtol=1e-7, atol=1e-7)
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_written_out_acceleration(inertia, seed):
+    """The written-out psiddot (the SQP's curvature on a GPU) against the matrix form: values,
+    and the second derivatives the curvature takes of it, on a batch (as it runs, vmapped)."""
+    rng = np.random.default_rng(20 + seed)
+    psi = jnp.stack([random_euler(rng) for _ in range(4)])
+    psidot, tau, mu = (jnp.asarray(rng.normal(size=(4, 3))) for _ in range(3))
+
+    def hess(f):
+        return jax.jit(jax.vmap(lambda a, b, c, m: jax.hessian(
+            lambda w: jnp.vdot(m, f(w[:3], w[3:6], w[6:], inertia)))(jnp.concatenate([a, b, c]))))
+
+    ref = jax.vmap(lambda a, b, c: euler_acceleration(a, b, c, inertia))(psi, psidot, tau)
+    got = jax.vmap(lambda a, b, c: euler_acceleration_written_out(a, b, c, inertia))(psi, psidot, tau)
+    np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13 * float(jnp.max(jnp.abs(ref))))
+    H_ref, H = hess(euler_acceleration)(psi, psidot, tau, mu), hess(euler_acceleration_written_out)(psi, psidot, tau, mu)
+    assert float(jnp.max(jnp.abs(H_ref))) > 1e-2
+    np.testing.assert_allclose(H, H_ref, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(H_ref))))
 
 
 def test_gyroscopic_term(inertia):

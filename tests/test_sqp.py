@@ -94,10 +94,11 @@ def test_iteration_limit_is_reported(variants):
     assert "iteration" in sol.message.lower()
 
 
-@pytest.mark.parametrize("name, attitude", [("time-weighted", "euler"), ("time-weighted", "quaternion")])
-def test_node_curvature_equals_interval_curvature(name, attitude):
+@pytest.mark.parametrize("name, attitude, written_out", [("time-weighted", "euler", False), ("time-weighted", "euler", True),
+                                                         ("time-weighted", "quaternion", False)])
+def test_node_curvature_equals_interval_curvature(name, attitude, written_out):
     """Trapezoidal's node-wise second-order terms (over the attitude form's
-    ``curvature_indices`` only) against the full Hessians of the interval function (an
+    ``nonlinear_indices`` and the bilinear disturbance) against the full Hessians of the interval function (an
     independent computation), with a free T (its border and corner too), for both forms."""
     sc = jd.load_scenario(name)
     nlp = _nlp.build_nlp(sc, "trapezoidal", 6, attitude)
@@ -108,7 +109,7 @@ def test_node_curvature_equals_interval_curvature(name, attitude):
     @jax.jit
     def both(Z, zT, lam):
         d = _nlp.local_model(nlp, Z, zT)
-        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam)
+        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam, written_out)
 
     ref, got = both(Z, zT, lam)
     for a, b in zip(ref, got):
@@ -139,7 +140,7 @@ def test_infeasible_problem_is_reported(variants):
 
 
 @pytest.mark.parametrize("field, value", [("algorithm", "newton"), ("sqp_rho", 0.0),
-                                          ("sqp_barrier_tol_factor", -1.0)])
+                                          ("sqp_barrier_tol_factor", -1.0), ("sqp_written_out", 1)])
 def test_bad_options_raise(field, value):
     with pytest.raises(ValueError, match=field):
         jd.SolverOptions(**{field: value})

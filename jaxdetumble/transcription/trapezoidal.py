@@ -11,9 +11,11 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdetumble.dynamics import disturbance, disturbance_jacobian
 from jaxdetumble.local_model import NodeModel
+from jaxdetumble.rotations import skew
 from jaxdetumble.transcription.base import Model, Transcription, dis
 
 
@@ -61,39 +63,54 @@ class Trapezoidal(Transcription):
             A=(-E - 0.5 * h * JF[:-1]) * col * row, B=(E - 0.5 * h * JF[1:]) * col * row,
             t=(-0.5 / nodes) * (F[:-1] + F[1:]) * T_scale / defect_scale[None])
 
-    def curvature(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale, cost_scale, lam):
+    def curvature(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale, cost_scale, lam,
+                  written_out: bool = False):
         """The second-order terms of the exact Hessian of ``0.5 |r|^2 + lam^T c`` that
         Gauss-Newton drops, ``r^T d2r + lam^T d2c``, in the scaled variables of
         :mod:`jaxdetumble.local_model` (``lam`` (N, n_c) in its units), as block-tridiagonal
         ``D, O, e, corner``. Node-wise: the defects are linear in the states but for
         ``-h/2 (f_k + f_{k+1})`` and each residual belongs to one node, so ``O`` is zero and
         node j's block is the Hessian of ``mult_j a(T) r_j . F_dis(z_j) - T/(2N) mu_j . f(z_j)``
-        (``a = sqrt(w2 h)``, ``mu_j = lam_{j-1} + lam_j``): ``f``'s over the variables it is
-        nonlinear in (the attitude form's ``curvature_indices``), ``F_dis``'s over ``p, f``
-        (it is bilinear), and the T terms from both gradients. The same matrix as the
-        interval-wise Hessians (``solver._curvature``; tests/test_sqp.py) at a fraction of
-        their cost."""
+        (``a = sqrt(w2 h)``, ``mu_j = lam_{j-1} + lam_j``), plus the T terms from both
+        gradients. ``f`` is affine in all but the attitude form's ``nonlinear_indices``
+        (``psi, psidot``), so its Hessian is forward mode over those alone on the reverse-mode
+        gradient (6 tangents for Euler angles, the other blocks by symmetry); ``F_dis``'s is
+        constant (eq. 12 is bilinear in ``p, f``). The same matrix as the interval-wise Hessians
+        (``solver._curvature``; tests/test_sqp.py) at a fraction of their cost. ``written_out``:
+        ``f`` from the form's ``state_derivative_written_out`` where it has one."""
         n, s = self.node_dim, self.state_dim
-        idx = jnp.asarray(self.form.curvature_indices)
-        pf = jnp.asarray([0, 1, 2, s, s + 1, s + 2])  # p and f
+        nl = np.asarray(self.form.nonlinear_indices)
+        is_nl = np.zeros(n, bool)
+        is_nl[nl] = True
+        at = np.zeros(n, int)
+        at[nl] = np.arange(nl.size)  # where each nonlinear variable is among them
         a = jnp.sqrt(model.w2 * T / nodes / cost_scale)
         r_now = a * jax.vmap(lambda w: self._node(model, w)[1])(W)
         mult = jnp.full(nodes + 1, 2.0, W.dtype).at[0].set(1.0).at[-1].set(1.0)
         pad = jnp.zeros((1, lam.shape[1]), lam.dtype)
         mu = (jnp.concatenate([pad, lam]) + jnp.concatenate([lam, pad])) / defect_scale[None]
 
+        xdot = getattr(self.form, "state_derivative_written_out", None) if written_out else None
+        xdot = xdot or self.form.state_derivative
+
         def dyn(w, mu_j):
-            return jnp.vdot(mu_j, self.xdot(model, w[:s], w[s:n]))
+            return jnp.vdot(mu_j, xdot(w[:s], w[s:n], model))
 
         def dis_r(w, r_j):
             return jnp.vdot(r_j, dis(w[:s], w[s:n]))
 
         def node(w, r_j, mu_j, m_j):
-            Hf = jax.hessian(lambda v: dyn(w.at[idx].set(v), mu_j))(w[idx])
-            Hd = jax.hessian(lambda v: dis_r(w.at[pf].set(v), r_j))(w[pf])
-            H = (jnp.zeros((n, n), W.dtype).at[idx[:, None], idx[None, :]].set(-0.5 * T / nodes * Hf)
-                 .at[pf[:, None], pf[None, :]].add(m_j * a * Hd))
-            e = m_j * a / (2 * T) * jax.grad(dis_r)(w, r_j) - jax.grad(dyn)(w, mu_j) / (2 * nodes)
+            def grad_at(v):  # the gradient, twice: the second is jacfwd's aux output
+                g = jax.grad(dyn)(w.at[nl].set(v), mu_j)
+                return g, g
+
+            G, g = jax.jacfwd(grad_at, has_aux=True)(w[nl])  # G[i, k] = d2 / dw_i dw_nl[k]
+            A = jnp.where(is_nl[None, :], G[:, at], 0.0)  # the nonlinear columns
+            Hf = A + A.T - jnp.where(is_nl[:, None] & is_nl[None, :], A, 0.0)
+            K = skew(r_j[3:])  # d2 (r . F_dis) / dp df = [r_tau]^x
+            Hd = jnp.zeros((n, n), W.dtype).at[0:3, s:s + 3].set(K).at[s:s + 3, 0:3].set(K.T)
+            H = -0.5 * T / nodes * Hf + m_j * a * Hd
+            e = m_j * a / (2 * T) * jax.grad(dis_r)(w, r_j) - g / (2 * nodes)
             return H, e, -m_j * a / (4 * T**2) * dis_r(w, r_j)
 
         H, e, cTT = jax.vmap(node)(W, r_now, mu, mult)
