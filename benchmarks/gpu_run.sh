@@ -48,7 +48,8 @@
 #                                     Lagrangian: the queue at B = 10,000 with the SQP (matrix
 #                                     and written-out curvature, sqp_written_out) and with the
 #                                     augmented Lagrangian, then B = 100,000 (one memory-sized
-#                                     chunk) with the faster SQP (about 8 minutes)
+#                                     chunk) with the faster SQP (about 8 minutes); `sqpq`: the
+#                                     three B = 10,000 queues alone (about 5 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -82,10 +83,16 @@ if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short devi
   fused_step 100 1 4000 && bt 150 queue_fused queue --linear-solver fused --no-ceilings
   ls -la "$OUT"; exit 0
 fi
+if [ "$PART" = sqpq ]; then  # the same three B = 10,000 queues alone (about 5 minutes)
+  bt 100 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
+  bt 100 queue_sqp_wo queue --algorithm sqp --sqp-written-out --no-ceilings --no-flops
+  bt 80 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
+  ls -la "$OUT"; exit 0
+fi
 if [ "$PART" = sqp ]; then  # the SQP algorithm against the augmented Lagrangian (about 8 minutes)
   bt 110 queue_sqp queue --algorithm sqp --no-ceilings --no-flops; rm=$(rate)
   bt 110 queue_sqp_wo queue --algorithm sqp --sqp-written-out --no-ceilings --no-flops; rw=$(rate)
-  bt 90 queue_al queue --no-ceilings --no-flops
+  bt 90 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
   wo=""; python3 -c "import sys; sys.exit(float('${rw:-0}') <= float('${rm:-0}'))" && wo=--sqp-written-out
   echo "== B=100000 sqp '$wo' $(date -u +%T)" >> "$LOG"
   timeout 150 python3 -m benchmarks.batch_throughput --device gpu --batch-sizes 100000 --schedules queue \
