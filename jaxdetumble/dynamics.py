@@ -78,7 +78,7 @@ def euler_acceleration_written_out(psi, psidot, tau, inertia):
     (:mod:`jaxdetumble.small3`): under ``vmap`` (and its derivatives under ``jax.jacfwd``) it is
     elementwise arithmetic over the batch, with no small batched matrix products, so XLA fuses
     it into a few elementwise kernels that move far fewer bytes (the SQP's curvature on a GPU,
-    ``SolverOptions.written_out_curvature``). Same values to rounding (tests/test_dynamics.py)."""
+    ``SolverOptions.sqp_written_out``). Same values to rounding (tests/test_dynamics.py)."""
     psi, psidot, tau, I = s3.vec(psi), s3.vec(psidot), s3.vec(tau), s3.mat(inertia)
     R, N_inv = rotation_entries(psi), rate_inv_entries(psi)
     dN_da, dN_db = rate_partials_entries(psi)

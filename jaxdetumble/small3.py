@@ -2,8 +2,8 @@
 
 Under ``vmap`` every entry is one array over the whole batch, so a product of two 3 x 3
 matrices is 27 elementwise multiplications instead of a batched ``dot`` over trailing 3 x 3
-dimensions, and a chain of them fuses into one elementwise kernel (the dynamics' Jacobian,
-:func:`jaxdetumble.dynamics.state_derivative_jacobian`). Entries may be Python floats.
+dimensions, and a chain of them fuses into elementwise kernels
+(:func:`jaxdetumble.dynamics.euler_acceleration_written_out`). Entries may be Python floats.
 """
 
 from __future__ import annotations
@@ -36,21 +36,8 @@ def cross(a, b):
     return a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]
 
 
-def skew(r):
-    """r^x: ``mv(skew(r), f) == cross(r, f)``."""
-    return (0.0, -r[2], r[1]), (r[2], 0.0, -r[0]), (-r[1], r[0], 0.0)
-
-
 def sub(a, b):
     return tuple(x - y for x, y in zip(a, b))
-
-
-def msub(A, B):
-    return tuple(sub(a, b) for a, b in zip(A, B))
-
-
-def scale(A, s):
-    return tuple(tuple(s * x for x in row) for row in A)
 
 
 def inv(A):
