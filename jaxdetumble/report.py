@@ -11,7 +11,7 @@ import jax
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.solve import check_solve_args, _solve
-from jaxdetumble.solver import SolverOptions
+from jaxdetumble.solver import ALGORITHMS, SolverOptions
 from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.transcription import METHODS
 
@@ -24,6 +24,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="attitude form: euler (the paper's) or quaternion (singularity-free)")
     p.add_argument("--out", default="out", help="output directory")
     p.add_argument("--no-robot", action="store_true", help="skip the arm motion and Fig. 2")
+    p.add_argument("--algorithm", default=None, choices=ALGORITHMS,
+                   help="SolverOptions.algorithm (default augmented-lagrangian; sqp: the "
+                        "defects kept as constraints, the exact Hessian of the Lagrangian)")
 
 
 def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude="euler"):
@@ -42,7 +45,8 @@ def run(args) -> int:
     if args.nodes < 2:
         raise ValueError(f"--nodes={args.nodes} must be at least 2")
     scenario = load_scenario(args.scenario)
-    solution, t_compile, t_solve = timed_solve(scenario, args.method, args.nodes, attitude=args.attitude)
+    options = SolverOptions() if args.algorithm is None else SolverOptions(algorithm=args.algorithm)
+    solution, t_compile, t_solve = timed_solve(scenario, args.method, args.nodes, options, args.attitude)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     s = summary(solution)
@@ -50,7 +54,9 @@ def run(args) -> int:
     print(f"status   {s['message']}")
     print(f"cost     {s['cost']:.9g}    T {s['T']:.4f} s")
     print(f"peak base force {s['peak_base_force_N']:.4g} N   peak base torque {s['peak_base_torque_Nm']:.4g} N m")
-    print(f"iterations {s['gn_iterations']} Gauss-Newton, {s['outer_iterations']} multiplier updates;"
+    steps, updates = ("SQP steps", "barrier updates") if options.algorithm == "sqp" else (
+        "Gauss-Newton steps", "multiplier updates")
+    print(f"iterations {s['gn_iterations']} {steps}, {s['outer_iterations']} {updates};"
           f" max defect {s['max_defect']:.2e}, stationarity {s['stationarity']:.2e}")
     print(f"compile {t_compile:.2f} s   solve {t_solve * 1e3:.1f} ms")
 

@@ -17,8 +17,8 @@ class SolveStats:
     """Solver statistics. Units: SI for defects and bound violations; ``stationarity`` is the
     KKT error in scaled variables with the objective normalised by the initial guess's cost."""
 
-    gn_iterations: jax.Array  # Gauss-Newton steps (accepted or rejected)
-    outer_iterations: jax.Array  # multiplier updates
+    gn_iterations: jax.Array  # solver steps, accepted or rejected (Gauss-Newton or SQP)
+    outer_iterations: jax.Array  # multiplier updates (augmented Lagrangian), barrier updates (SQP)
     max_defect: jax.Array  # max |defect| (SI units of the state)
     max_bound_violation: jax.Array  # max violation of any box bound or boundary condition
     stationarity: jax.Array  # KKT error (Lagrangian gradient and complementarity)

@@ -31,7 +31,7 @@ with ``l == u`` and are simply held fixed).
 Converged means ``max |c| <= constraint_tol`` (SI units), the bounds hold (strictly, by
 construction), and the KKT error of the original problem -- Lagrangian gradient
 ``|g - z_l + z_u|_inf`` and complementarity ``max (z - l) z_l, (u - z) z_u`` -- is at most
-``stationarity_tol`` (scaled variables, objective normalised by the initial guess's cost).
+``SolverOptions.kkt_tol`` (scaled variables, objective normalised by the initial guess's cost).
 
 ``SolverOptions(algorithm="sqp")`` replaces the step by :func:`jaxdetumble.sqp.step` (the defects
 kept as constraints of every step) on the same state, barrier and solves.
@@ -73,7 +73,10 @@ class SolverOptions:
     # converged against 9993 (10,000 samples, benchmarks/RESULTS.md session 17).
     algorithm: str = "augmented-lagrangian"
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
-    stationarity_tol: float = 1e-7  # KKT error, scaled / normalised units
+    # KKT error, scaled / normalised units; None: 1e-7 for the augmented Lagrangian, 1e-9 for
+    # the SQP, which at 1e-7 can stop with a weakly determined direction (the paper scenario's
+    # final yaw) still 1e-4 from IPOPT's; at 1e-9 2e-6, for 3.5 % more steps (RESULTS.md, 18).
+    stationarity_tol: float | None = None
     hessian: str = "gauss-newton"  # "gauss-newton", "exact" or "auto"
     # The block-tridiagonal solve (:mod:`jaxdetumble.banded`): "scan", the sequential block
     # Cholesky (fastest on the CPU), "cyclic", block cyclic reduction (log2 N batched levels; on
@@ -140,7 +143,9 @@ class SolverOptions:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
-        for name in ("exact_after", "constraint_tol", "stationarity_tol", "rho0", "mu0",
+        if self.stationarity_tol is not None and not self.stationarity_tol > 0:
+            raise ValueError(f"stationarity_tol={self.stationarity_tol!r} must be positive (or None)")
+        for name in ("exact_after", "constraint_tol", "rho0", "mu0",
                      "beta0", "beta_min", "sqp_rho", "sqp_barrier_tol_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be positive")
@@ -149,6 +154,13 @@ class SolverOptions:
     def kernel(self) -> banded_kernel.KernelOptions:
         """The fused kernel's variant (``kernel_warps``, ``kernel_refine``)."""
         return banded_kernel.KernelOptions(self.kernel_warps, self.kernel_refine)
+
+    @property
+    def kkt_tol(self) -> float:
+        """``stationarity_tol``, or its default for the algorithm (1e-7, or 1e-9 for the SQP)."""
+        if self.stationarity_tol is not None:
+            return self.stationarity_tol
+        return 1e-9 if self.algorithm == "sqp" else 1e-7
 
     def iteration_limit(self, free_time: bool) -> int:
         """``max_iterations``, or its default for a fixed (500) or free (2000) T."""
@@ -412,7 +424,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     finite = jnp.isfinite(kkt0) & jnp.isfinite(cmax)
     # The gradient holds rho * c, c a difference of O(1) numbers: its rounding error, about
     # eps * rho, is the stationarity attainable at this penalty.
-    stat_tol = jnp.maximum(opts.stationarity_tol, 2e-15 * s.rho)
+    stat_tol = jnp.maximum(opts.kkt_tol, 2e-15 * s.rho)
     converged = finite & (kkt0 <= stat_tol) & (cmax <= opts.constraint_tol)
 
     # Outer update, once the barrier subproblem meets its tolerance.

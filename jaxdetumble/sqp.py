@@ -98,7 +98,7 @@ def step(nlp: NLP, opts, s):
     kkt_b = jnp.maximum(jnp.maximum(S._kkt(s.Z, gZ, lZ, uZ, s.beta), S._kkt(s.T, gT, lT, uT, s.beta)),
                         jnp.max(jnp.abs(d.c)))
     finite = jnp.isfinite(kkt0) & jnp.isfinite(cmax)
-    converged = finite & (kkt0 <= opts.stationarity_tol) & (cmax <= opts.constraint_tol)
+    converged = finite & (kkt0 <= opts.kkt_tol) & (cmax <= opts.constraint_tol)
 
     # Barrier update (monotone), the filter cleared with it.
     upd = finite & ~converged & (kkt_b <= opts.sqp_barrier_tol_factor * s.beta) & (s.beta > opts.beta_min)

@@ -217,7 +217,7 @@ def test_auto_hessian_switches_where_gauss_newton_stalls(solved):
     # Gauss-Newton still stalls at the iteration limit.
     gn = jd.solve(sc, nodes=N)
     assert gn.status_enum == jd.Status.MAX_ITERATIONS
-    assert float(gn.stats.stationarity) > 100 * jd.SolverOptions().stationarity_tol
+    assert float(gn.stats.stationarity) > 100 * jd.SolverOptions().kkt_tol
     paper, gn_paper = solved["paper"][0], solved["paper"][1]
     auto = jd.solve(paper, nodes=N, options=AUTO)
     assert int(auto.stats.gn_iterations) == int(gn_paper.stats.gn_iterations)

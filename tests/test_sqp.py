@@ -55,7 +55,7 @@ def test_multipliers_are_the_sqp_multipliers(solved):
     derivatives are the SQP's own (the Lagrangian gradient vanishes with them)."""
     sc, sol, _ = solved["paper"]
     assert float(sol.stats.penalty) == 0.0
-    assert float(sol.stats.stationarity) <= SQP.stationarity_tol
+    assert float(sol.stats.stationarity) <= SQP.kkt_tol
 
 
 def test_converges_where_gauss_newton_is_linear(solved, variants):
@@ -140,7 +140,14 @@ def test_infeasible_problem_is_reported(variants):
 
 
 @pytest.mark.parametrize("field, value", [("algorithm", "newton"), ("sqp_rho", 0.0),
-                                          ("sqp_barrier_tol_factor", -1.0), ("sqp_written_out", 1)])
+                                          ("sqp_barrier_tol_factor", -1.0), ("sqp_written_out", 1),
+                                          ("stationarity_tol", 0.0)])
 def test_bad_options_raise(field, value):
     with pytest.raises(ValueError, match=field):
         jd.SolverOptions(**{field: value})
+
+
+def test_stationarity_tolerance_defaults_by_algorithm():
+    assert jd.SolverOptions(algorithm="sqp").kkt_tol == 1e-9
+    assert jd.SolverOptions(algorithm="augmented-lagrangian").kkt_tol == 1e-7
+    assert jd.SolverOptions(algorithm="sqp", stationarity_tol=3e-6).kkt_tol == 3e-6
