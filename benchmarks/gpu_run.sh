@@ -49,7 +49,8 @@
 #                                     and written-out curvature, sqp_written_out) and with the
 #                                     augmented Lagrangian, then B = 100,000 (one memory-sized
 #                                     chunk) with the faster SQP (about 8 minutes); `sqpq`: the
-#                                     three B = 10,000 queues alone (about 5 minutes)
+#                                     three B = 10,000 queues alone (about 5 minutes); `sqp2`:
+#                                     the SQP's and the augmented Lagrangian's alone (3.5 min)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -86,6 +87,11 @@ fi
 if [ "$PART" = sqpq ]; then  # the same three B = 10,000 queues alone (about 5 minutes)
   bt 100 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
   bt 100 queue_sqp_wo queue --algorithm sqp --sqp-written-out --no-ceilings --no-flops
+  bt 80 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = sqp2 ]; then  # the SQP and the augmented Lagrangian alone (about 3.5 minutes)
+  bt 100 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
   bt 80 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
   ls -la "$OUT"; exit 0
 fi

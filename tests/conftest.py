@@ -3,7 +3,9 @@
 Compiled programs are shared through a persistent compilation cache private to the session (a
 fresh temporary directory, removed at the end, unless ``JAX_COMPILATION_CACHE_DIR`` is set): the
 notebooks' fresh kernels and the command-line subprocesses then reuse what the suite, or an
-earlier notebook, already compiled, instead of compiling the same solver again.
+earlier notebook, already compiled, instead of compiling the same solver again. Under
+pytest-xdist (``-n 2``, pyproject.toml) the controller process sets the directory before it
+starts the workers, which inherit it and share the cache; the controller removes it.
 
 On jaxlib 0.10 the CPU programs are compiled without XLA's MLIR fusion emitters
 (``--xla_cpu_use_fusion_emitters=false``, set in ``XLA_FLAGS`` before any backend starts, so the
