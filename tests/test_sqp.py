@@ -3,6 +3,8 @@ optimality conditions, the augmented-Lagrangian solver, and its failure modes.""
 
 from __future__ import annotations
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -151,3 +153,21 @@ def test_stationarity_tolerance_defaults_by_algorithm():
     assert jd.SolverOptions(algorithm="sqp").kkt_tol == 1e-9
     assert jd.SolverOptions(algorithm="augmented-lagrangian").kkt_tol == 1e-7
     assert jd.SolverOptions(algorithm="sqp", stationarity_tol=3e-6).kkt_tol == 3e-6
+
+
+def test_solve_command_with_the_sqp(solved, tmp_path, capsys):
+    """``jaxdetumble solve --algorithm sqp``: the library's SQP optimum (the same program), its
+    report counting SQP steps and barrier updates; a bad ``--nodes`` ends with exit status 2."""
+    from jaxdetumble import cli
+
+    _, sol, _ = solved["paper"]
+    rc = cli.main(["solve", "--nodes", str(N), "--no-robot", "--algorithm", "sqp", "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    st = sol.stats
+    assert f"{int(st.gn_iterations)} SQP steps, {int(st.outer_iterations)} barrier updates" in out
+    written = json.loads((tmp_path / "solution.json").read_text())
+    assert written["converged"] and written["gn_iterations"] == int(st.gn_iterations)
+    assert abs(written["cost"] - float(sol.cost)) <= 1e-12 * abs(float(sol.cost))
+    assert cli.main(["solve", "--nodes", "1", "--algorithm", "sqp", "--out", str(tmp_path)]) == 2
+    assert "--nodes=1" in capsys.readouterr().err
