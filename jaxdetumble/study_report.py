@@ -111,7 +111,7 @@ def write_report(result: StudyResult) -> dict:
 
 def _active_bounds_section(table: dict, conv) -> list[str]:
     """Which bounds of the box bind at the optimum, and what they cost the solver: per group,
-    the converged samples with a node on a bound and the Gauss-Newton steps with and without."""
+    the converged samples with a node on a bound and the solver steps with and without."""
     groups = [g for g in BOUND_GROUPS if f"active_{g}" in table]
     conv = np.asarray(conv, bool)
     if not groups or not conv.any():
@@ -126,7 +126,7 @@ def _active_bounds_section(table: dict, conv) -> list[str]:
                      mean(its[on]), mean(its[~on])])
     return ["", "## Active bounds (converged samples)", "",
             *_md_table(["bound group", "samples with a node on a bound", "nodes on a bound (mean, those samples)",
-                        "GN steps (mean), with", "GN steps (mean), without"], rows)]
+                        "solver steps (mean), with", "solver steps (mean), without"], rows)]
 
 
 def _summary_column(name):
@@ -190,6 +190,6 @@ def write_plots(table: dict, directory: Path) -> dict:
     fig, ax = plt.subplots(figsize=(5, 3.5))
     it = table["gn_iterations"]
     ax.hist(it, bins=np.arange(0, int(np.max(it)) + 6, 5))
-    ax.set(xlabel="Gauss-Newton iterations", ylabel="samples", title="Solver iterations")
+    ax.set(xlabel="solver steps (Gauss-Newton or SQP)", ylabel="samples", title="Solver iterations")
     save(fig, "iterations_hist")
     return files
