@@ -11,6 +11,10 @@ On jaxlib 0.10 the CPU programs are compiled without XLA's MLIR fusion emitters
 (``--xla_cpu_use_fusion_emitters=false``, set in ``XLA_FLAGS`` before any backend starts, so the
 kernels and subprocesses inherit it): the solver compiles in 3.9 s instead of 6.3 s at the same
 speed (benchmarks/RESULTS.md). Other versions are left alone, since an unknown XLA flag aborts.
+On every version LLVM optimises the CPU code at level 2 instead of 3
+(``--xla_backend_optimization_level=2``, a long-standing XLA option): the suite is
+compile-bound, and the solver then compiles about 20 % faster and runs at the same speed
+(benchmarks/RESULTS.md, 2026-12-18). Either flag already in ``XLA_FLAGS`` is left as set.
 """
 
 import os
@@ -22,6 +26,8 @@ import jaxlib
 
 if jaxlib.__version__.startswith("0.10.") and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=2").strip()
 
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
