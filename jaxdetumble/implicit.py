@@ -15,7 +15,8 @@ dropped. Its optimality conditions, a square system in ``(Z, zT, lam)``:
 ``theta`` is the scenario (every float leaf). If the active set does not change nearby,
 ``dy/dtheta = -(dF/dy)^-1 dF/dtheta``. ``dF/dy`` is the KKT matrix ``[[H, A^T], [A, 0]]`` with
 held rows replaced by unit rows, ``H`` the *exact* Hessian of the Lagrangian (per-interval
-second derivatives of the transcription's ``interval``), so every transcription is covered.
+second derivatives of the transcription's ``interval``, so every transcription is covered;
+node-wise for trapezoidal collocation, :func:`node_derivatives`).
 
 The scales (variable, defect, T and cost normalisation) are those of the solve, held constant:
 a scaling is a change of variables, so the optimum in SI units does not depend on it.
@@ -35,7 +36,7 @@ import jax
 import jax.numpy as jnp
 
 from jaxdetumble import banded_lu
-from jaxdetumble.nlp import NLP, interval_fn, scaled_residuals, stack_intervals, with_parameters
+from jaxdetumble.nlp import NLP, interval_fn, local_model, scaled_residuals, stack_intervals, with_parameters
 from jaxdetumble.status import Status
 
 
@@ -106,7 +107,39 @@ def _assemble(y, held: ActiveSet, g, bounds, c):
 
 def interval_derivatives(nlp: NLP, y):
     """Per interval: the exact Hessian of ``0.5 |r_k|^2 + lam_k^T c_k`` (N, 2b+1, 2b+1) and
-    the Jacobian of ``c_k`` (N, n_c, 2b+1), both with respect to ``[z_k, z_{k+1}, zT]``."""
+    the Jacobian of ``c_k`` (N, n_c, 2b+1), both with respect to ``[z_k, z_{k+1}, zT]``.
+    Node-wise where the transcription has a curvature (trapezoidal), else by interval; only
+    their sums onto the nodes (:func:`kkt_blocks`) are the same, not each interval's share."""
+    if hasattr(nlp.transcription, "curvature"):
+        return node_derivatives(nlp, y)
+    return interval_hessians(nlp, y)
+
+
+def node_derivatives(nlp: NLP, y):
+    """:func:`interval_derivatives` from node-wise pieces: the Gauss-Newton matrix of
+    :class:`~jaxdetumble.local_model.NodeModel` plus the transcription's ``curvature`` (the
+    SQP's, ``r^T d2r + lam^T d2c``); interval k holds node k's blocks and the last interval
+    node N's too, interval 0 the T corner. It compiles in about half the time of the
+    interval-wise second derivatives (benchmarks/RESULTS.md, session 20)."""
+    Z, zT, lam = y
+    d = local_model(nlp, Z, zT)
+    W, T = nlp.unscale(Z, zT)
+    c = nlp.transcription.curvature(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale,
+                                    nlp.defect_scale, nlp.cost_scale, lam)
+    D, O, e, corner = (g + h for g, h in zip(d.normal(0.0), c))
+    N, b = O.shape[:2]
+    t = 2 * b
+    H = jnp.zeros((N, t + 1, t + 1), D.dtype)
+    H = H.at[:, :b, :b].set(D[:-1]).at[-1, b:t, b:t].set(D[-1])
+    H = H.at[:, :b, b:t].set(O).at[:, b:t, :b].set(jnp.swapaxes(O, 1, 2))
+    H = H.at[:, :b, t].set(e[:-1]).at[:, t, :b].set(e[:-1])
+    H = H.at[-1, b:t, t].set(e[-1]).at[-1, t, b:t].set(e[-1]).at[0, t, t].set(corner)
+    return H, jnp.concatenate([d.A, d.B, d.t[:, :, None]], axis=2)
+
+
+def interval_hessians(nlp: NLP, y):
+    """:func:`interval_derivatives` for any transcription: second derivatives of its
+    ``interval`` (forward over reverse mode)."""
     Z, zT, lam = y
     f = interval_fn(nlp)
 

@@ -16,6 +16,9 @@ import pytest
 import jaxdetumble as jd
 from benchmarks.ipopt_reference import IpoptReference
 from jaxdetumble.dynamics import disturbance
+from jaxdetumble.implicit import interval_hessians, node_derivatives
+from jaxdetumble.local_model import scatter_mat
+from jaxdetumble.nlp import build_nlp, initial_guess
 
 # At N = 50 the paper optimum comes to rest 3e-5 m from x_upper[0]: a step of 1e-4 m in p0
 # changes its active set. At N = 10 every bound is clearly active or clearly inactive.
@@ -182,6 +185,26 @@ def test_under_jit_and_vmap(paper, forward):
     J2 = jax.jacfwd(lambda q: jd_outputs(paper, q))(p2)
     for g, jac in zip(grads, (J, J2)):
         np.testing.assert_allclose(np.asarray(g), _contract(jac), rtol=1e-8, atol=1e-8)
+
+
+def test_node_derivatives_equal_the_interval_hessians():
+    """The trapezoidal KKT matrix from node-wise pieces (Gauss-Newton matrix plus the SQP's
+    curvature) equals the one from each interval's second derivatives, summed onto the nodes,
+    at an arbitrary point and multipliers with a free T (every block, border and corner)."""
+    sc = jd.load_scenario("time-weighted")
+    problem = build_nlp(sc, "trapezoidal", 3)
+    Z, zT = initial_guess(problem, sc)
+    rng = np.random.default_rng(0)
+    Z = Z + 0.1 * jnp.asarray(rng.normal(size=Z.shape))
+    lam = jnp.asarray(rng.normal(size=(3, problem.transcription.state_dim)))
+    y = (Z, zT * 1.1, lam)
+    (H1, J1), (H2, J2) = (jax.jit(f)(problem, y) for f in (node_derivatives, interval_hessians))
+    b = problem.transcription.block_size
+    np.testing.assert_allclose(np.asarray(J1), np.asarray(J2), rtol=0, atol=1e-14)
+    for got, want in zip(scatter_mat(H1, b), scatter_mat(H2, b)):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=0,
+                                   atol=1e-12 * max(1.0, float(jnp.max(jnp.abs(H2)))))
+    assert float(jnp.max(jnp.abs(H2[:, :b, 2 * b]))) > 1e-3  # the T border is exercised
 
 
 def test_not_converged_gives_nan(paper):
