@@ -119,7 +119,7 @@ def node_derivatives(nlp: NLP, y):
     """:func:`interval_derivatives` from node-wise pieces: the Gauss-Newton matrix of
     :class:`~jaxdetumble.local_model.NodeModel` plus the transcription's ``curvature`` (the
     SQP's, ``r^T d2r + lam^T d2c``); interval k holds node k's blocks and the last interval
-    node N's too, interval 0 the T corner. It compiles in about half the time of the
+    node N's too, interval 0 the T corner. It compiles in about a quarter less time than the
     interval-wise second derivatives (benchmarks/RESULTS.md, session 20)."""
     Z, zT, lam = y
     d = local_model(nlp, Z, zT)
