@@ -37,6 +37,7 @@ import jax.numpy as jnp
 
 from jaxdetumble import banded_lu
 from jaxdetumble.nlp import NLP, interval_fn, local_model, scaled_residuals, stack_intervals, with_parameters
+from jaxdetumble.sqp import curvature
 from jaxdetumble.status import Status
 
 
@@ -117,15 +118,14 @@ def interval_derivatives(nlp: NLP, y):
 
 def node_derivatives(nlp: NLP, y):
     """:func:`interval_derivatives` from node-wise pieces: the Gauss-Newton matrix of
-    :class:`~jaxdetumble.local_model.NodeModel` plus the transcription's ``curvature`` (the
-    SQP's, ``r^T d2r + lam^T d2c``); interval k holds node k's blocks and the last interval
-    node N's too, interval 0 the T corner. It compiles in about a quarter less time than the
-    interval-wise second derivatives (benchmarks/RESULTS.md, session 20)."""
+    :class:`~jaxdetumble.local_model.NodeModel` plus the SQP's node-wise curvature
+    (:func:`jaxdetumble.sqp.curvature`, ``r^T d2r + lam^T d2c``); interval k holds node k's
+    blocks and the last interval node N's too, interval 0 the T corner. It compiles in about a
+    quarter less time than the interval-wise second derivatives (benchmarks/RESULTS.md,
+    session 20)."""
     Z, zT, lam = y
     d = local_model(nlp, Z, zT)
-    W, T = nlp.unscale(Z, zT)
-    c = nlp.transcription.curvature(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale,
-                                    nlp.defect_scale, nlp.cost_scale, lam)
+    c = curvature(nlp, Z, zT, d.r, lam)
     D, O, e, corner = (g + h for g, h in zip(d.normal(0.0), c))
     N, b = O.shape[:2]
     t = 2 * b

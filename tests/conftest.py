@@ -24,10 +24,17 @@ import tempfile
 import jax
 import jaxlib
 
-if jaxlib.__version__.startswith("0.10.") and "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false").strip()
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=2").strip()
+
+def _default_xla_flag(name, value):
+    """Append ``--name=value`` to ``XLA_FLAGS`` unless the flag is already set there."""
+    flags = os.environ.get("XLA_FLAGS", "")
+    if name not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --{name}={value}".strip()
+
+
+if jaxlib.__version__.startswith("0.10."):
+    _default_xla_flag("xla_cpu_use_fusion_emitters", "false")
+_default_xla_flag("xla_backend_optimization_level", 2)
 
 _OWN_CACHE = "JAX_COMPILATION_CACHE_DIR" not in os.environ
 if _OWN_CACHE:
