@@ -77,6 +77,10 @@ def _parse(argv):
     ap.add_argument("--sqp-written-out", action="store_true",
                     help="SolverOptions.sqp_written_out=True: the SQP's curvature from the "
                          "written-out dynamics (fewer bytes)")
+    ap.add_argument("--sqp-curvature-float32", action="store_true",
+                    help="SolverOptions.sqp_curvature_float32=True: the SQP's curvature in float32")
+    ap.add_argument("--line-search-steps", type=int, default=None,
+                    help="SolverOptions.line_search_steps (trial lengths a step)")
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
@@ -139,7 +143,9 @@ def _options(jaxdetumble, args):
                                 ("kernel_warps", args.kernel_warps),
                                 ("kernel_refine", True if args.kernel_refine else None),
                                 ("kernel_least_squares", False if args.kernel_stored_blocks else None),
-                                ("sqp_written_out", True if args.sqp_written_out else None))
+                                ("sqp_written_out", True if args.sqp_written_out else None),
+                                ("sqp_curvature_float32", True if args.sqp_curvature_float32 else None),
+                                ("line_search_steps", args.line_search_steps))
               if v is not None}
     return jaxdetumble.SolverOptions(**chosen)
 

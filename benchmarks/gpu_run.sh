@@ -51,6 +51,12 @@
 #                                     chunk) with the faster SQP (about 8 minutes); `sqpq`: the
 #                                     three B = 10,000 queues alone (about 5 minutes); `sqp2`:
 #                                     the SQP's and the augmented Lagrangian's alone (3.5 min)
+#   bash benchmarks/gpu_run.sh sqpbig B = 100,000: the augmented Lagrangian, the written-out SQP
+#                                     in one chunk, with 16384 lanes, with 20-step rounds; the
+#                                     SQP's FLOP/s and bytes/s at B = 10,000 (about 6 minutes)
+#   bash benchmarks/gpu_run.sh sqpf   step_profile of the SQP's step and curvature at B = 8192,
+#                                     then B = 100,000 in one chunk: the written-out SQP, with
+#                                     sqp_curvature_float32, with 3 trial lengths, both (7 min)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -80,6 +86,23 @@ fused_step() {  # fused_step LIMIT SIZES...: step_profile of the step and the so
     --parts "solver step" "Cholesky + solve" --exclude lanes cyclic > "$OUT/step.md" 2>> "$LOG"
   grep -q "fused kernel Cholesky + solve (banded_kernel) |" "$OUT/step.md"  # a row: it ran
 }
+profile() {  # profile LIMIT SIZES... -- PARTS...: step_profile of the parts (not those named in
+  # $EXCLUDE) at the batch sizes, into step.md
+  local limit=$1 sizes=(); shift
+  while [ "$1" != -- ]; do sizes+=("$1"); shift; done; shift
+  echo "== profile $(date -u +%T)" >> "$LOG"
+  timeout "$limit" python3 -m benchmarks.step_profile --device gpu --batch-sizes "${sizes[@]}" --repeats 10 \
+    --parts "$@" --exclude lanes cyclic $EXCLUDE > "$OUT/step.md" 2>> "$LOG"
+}
+best_of() {  # best_of LIMIT NAME:ARGS...: the fused queue at B = 10,000 for each variant; BEST:
+  # the fastest variant's arguments
+  local limit=$1 bestr=0 r v; shift; BEST=""
+  for v in "$@"; do
+    bt "$limit" "queue_${v%%:*}" queue --linear-solver fused ${v#*:} --no-ceilings; r=$(rate)
+    python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; BEST="${v#*:}"; }
+  done
+  echo "== best fused: '$BEST' ($bestr/s)" >> "$LOG"
+}
 if [ "$PART" = fusedq ]; then  # the fused kernel in about 4 minutes (short device budgets)
   fused_step 100 1 4000 && bt 150 queue_fused queue --linear-solver fused --no-ceilings
   ls -la "$OUT"; exit 0
@@ -93,6 +116,27 @@ fi
 if [ "$PART" = sqp2 ]; then  # the SQP and the augmented Lagrangian alone (about 3.5 minutes)
   bt 100 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
   bt 80 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = sqpf ]; then  # where the SQP step's time goes at the queue's width (B = 8192), then
+  # B = 100,000 in one chunk: the written-out SQP, with the float32 curvature, with 3 trial
+  # lengths, with both (about 7 minutes)
+  EXCLUDE="kernel_least_squares" profile 170 8192 -- sqp residuals 'linear_solver="fused"'
+  B=(--batch-sizes 100000 --chunk-size 100000 --no-ceilings --no-flops --algorithm sqp --sqp-written-out)
+  bt 90 q100k_sqp queue "${B[@]}"
+  bt 90 q100k_sqp_f32 queue "${B[@]}" --sqp-curvature-float32
+  bt 90 q100k_sqp_ls3 queue "${B[@]}" --line-search-steps 3
+  bt 90 q100k_sqp_f32_ls3 queue "${B[@]}" --sqp-curvature-float32 --line-search-steps 3
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = sqpbig ]; then  # B = 100,000: the augmented Lagrangian beside the written-out SQP
+  # in one chunk, wider and with longer rounds, then the SQP's FLOP/s at B = 10,000 (about 6 min)
+  B=(--batch-sizes 100000 --no-ceilings --no-flops)
+  bt 100 queue100k_al queue "${B[@]}" --chunk-size 0 --algorithm augmented-lagrangian
+  bt 100 queue100k_sqp queue "${B[@]}" --chunk-size 100000 --algorithm sqp --sqp-written-out
+  bt 100 queue100k_sqp_w16k queue "${B[@]}" --chunk-size 100000 --width 16384 --algorithm sqp --sqp-written-out
+  bt 100 queue100k_sqp_r20 queue "${B[@]}" --chunk-size 100000 --round-steps 20 --algorithm sqp --sqp-written-out
+  bt 110 queue_sqp_flops queue --algorithm sqp --sqp-written-out --no-ceilings
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = sqp ]; then  # the SQP algorithm against the augmented Lagrangian (about 8 minutes)
@@ -112,23 +156,6 @@ if [ "$PART" = warps ]; then  # the kernel's warps in the queue (about 5 minutes
   bt 120 queue100k_w2 queue --batch-sizes 100000 --chunk-size 0 --linear-solver fused --kernel-warps 2 --no-ceilings
   ls -la "$OUT"; exit 0
 fi
-profile() {  # profile LIMIT SIZES... -- PARTS...: step_profile of the parts (not those named in
-  # $EXCLUDE) at the batch sizes, into step.md
-  local limit=$1 sizes=(); shift
-  while [ "$1" != -- ]; do sizes+=("$1"); shift; done; shift
-  echo "== profile $(date -u +%T)" >> "$LOG"
-  timeout "$limit" python3 -m benchmarks.step_profile --device gpu --batch-sizes "${sizes[@]}" --repeats 10 \
-    --parts "$@" --exclude lanes cyclic $EXCLUDE > "$OUT/step.md" 2>> "$LOG"
-}
-best_of() {  # best_of LIMIT NAME:ARGS...: the fused queue at B = 10,000 for each variant; BEST:
-  # the fastest variant's arguments
-  local limit=$1 bestr=0 r v; shift; BEST=""
-  for v in "$@"; do
-    bt "$limit" "queue_${v%%:*}" queue --linear-solver fused ${v#*:} --no-ceilings; r=$(rate)
-    python3 -c "import sys; sys.exit(float('${r:-0}') <= float('$bestr'))" && { bestr=$r; BEST="${v#*:}"; }
-  done
-  echo "== best fused: '$BEST' ($bestr/s)" >> "$LOG"
-}
 PARTS=("Gauss-Newton model" "normal matrix" "solver step" "fused kernel")
 if [ "$PART" = mini ]; then
   EXCLUDE="8 warps" profile 70 4000 -- "fused"

@@ -126,6 +126,22 @@ def main(argv=None):
         "fused kernel from J's rows (least squares) + solve": (
             lambda ls, r: banded.least_squares_solve_many(ls, r[..., None], "fused")[..., 0], (ls, r)),
     }
+    # algorithm="sqp" (jaxdetumble/sqp.py) on the fused kernel: its step and its curvature,
+    # with the multipliers of a point a few steps in (nonzero, so nothing folds away)
+    from jaxdetumble import sqp as _sqp
+
+    sqp_opts = {label: solver.SolverOptions(algorithm="sqp", linear_solver="fused", **kw) for label, kw in (
+        ("", {}), (", written out", dict(sqp_written_out=True)),
+        (", written out, float32 curvature", dict(sqp_written_out=True, sqp_curvature_float32=True)))}
+    s_sqp = solver.init(p, *_nlp.initial_guess(p, sc), sqp_opts[""])
+    for _ in range(3):
+        s_sqp = jax.jit(lambda s: _sqp.step(p, sqp_opts[""], s))(s_sqp)
+    for label, o in sqp_opts.items():
+        parts[f"sqp step, fused{label}"] = (lambda s, o=o: _sqp.step(p, o, s), (s_sqp,))
+        parts[f"sqp curvature{label}"] = (
+            lambda z, t, lam, o=o: _sqp.curvature(p, z, t, None, lam, o.sqp_written_out, o.sqp_curvature_float32),
+            (s_sqp.Z.z, s_sqp.T.z, s_sqp.lam))
+    parts["residuals (one line-search trial)"] = (lambda z, t: _nlp.scaled_residuals(p, z, t), (s_sqp.Z.z, s_sqp.T.z))
     variants = set()  # the kernel's variants (GPU only): warps a program, refinement
     if args.device == "cpu":
         parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)

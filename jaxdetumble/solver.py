@@ -127,6 +127,11 @@ class SolverOptions:
     # (dynamics.euler_acceleration_written_out: elementwise, fewer bytes; meant for GPUs) instead
     # of the matrix form. Same matrix to rounding; the quaternion form has only the matrix form.
     sqp_written_out: bool = False
+    # algorithm="sqp": the curvature (r^T d2r + lam^T d2c) computed in float32 and added to the
+    # float64 matrix. It changes the step's matrix only, never the gradient, the defects or the
+    # stopping test, so the optimum and its tolerance stay float64's; meant for GPUs, where
+    # float32 moves half the bytes (benchmarks/RESULTS.md, session 21).
+    sqp_curvature_float32: bool = False
     debug: bool = False
 
     def __post_init__(self):
@@ -138,7 +143,7 @@ class SolverOptions:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
-        for name in ("kernel_refine", "kernel_least_squares", "sqp_written_out"):
+        for name in ("kernel_refine", "kernel_least_squares", "sqp_written_out", "sqp_curvature_float32"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if self.max_iterations is not None and not self.max_iterations > 0:

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jaxdetumble import banded
@@ -68,16 +69,30 @@ def _linearised_defects(d, dZ, dT):
     return d.c + jnp.einsum("kci,ki->kc", d.Jc, dy)
 
 
-def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False):
+def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False, float32: bool = False):
     """``r^T d2r + lam^T d2c`` as block-tridiagonal ``D, O, e, corner``: node-wise where the
     transcription gives it (trapezoidal; ``written_out``: from the written-out dynamics where the
-    attitude form has them), else by interval (``solver._curvature``)."""
+    attitude form has them), else by interval (``solver._curvature``). ``float32``: computed in
+    float32 from the float64 point and returned in the point's dtype."""
     tr = nlp.transcription
     if hasattr(tr, "curvature"):
         W, T = nlp.unscale(Z, zT)
-        return tr.curvature(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale, nlp.defect_scale,
-                            nlp.cost_scale, lam, written_out)
-    return S._curvature((nlp, Z, zT, r, lam))
+        args = (W, T, nlp.model, nlp.scale, nlp.T_scale, nlp.defect_scale, nlp.cost_scale, lam)
+        if float32:
+            args = _to_float32(args)
+        W, T, model, scale, T_scale, defect_scale, cost_scale, lam = args
+        out = tr.curvature(W, T, nlp.nodes, model, scale, T_scale, defect_scale, cost_scale, lam,
+                           written_out)
+    else:
+        ops = _to_float32((nlp, Z, zT, r, lam)) if float32 else (nlp, Z, zT, r, lam)
+        out = S._curvature(ops)
+    return jax.tree.map(lambda a: a.astype(Z.dtype), out)
+
+
+def _to_float32(tree):
+    """Every float64 array leaf of ``tree`` as float32 (other leaves as they are)."""
+    f64 = lambda a: isinstance(a, (jax.Array, np.ndarray)) and a.dtype == np.float64
+    return jax.tree.map(lambda a: a.astype(np.float32) if f64(a) else a, tree)
 
 
 def _objective(nlp: NLP, r, Z, zT, beta):
@@ -108,7 +123,8 @@ def step(nlp: NLP, opts, s):
     # The regularised KKT step with the exact Hessian of the Lagrangian.
     rho = opts.sqp_rho
     D, O, e, cTT = d.normal(rho)
-    cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam, opts.sqp_written_out)
+    cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam, opts.sqp_written_out,
+                               opts.sqp_curvature_float32)
     D, O, e, cTT = D + cD, O + cO, e + ce, cTT + cc
     sig_Z = S._sigma(s.Z, lZ, uZ)
     fixed = (uZ <= lZ).astype(D.dtype)

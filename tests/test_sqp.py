@@ -96,12 +96,14 @@ def test_iteration_limit_is_reported(variants):
     assert "iteration" in sol.message.lower()
 
 
-@pytest.mark.parametrize("name, attitude, written_out", [("time-weighted", "euler", False), ("time-weighted", "euler", True),
-                                                         ("time-weighted", "quaternion", False)])
-def test_node_curvature_equals_interval_curvature(name, attitude, written_out):
+@pytest.mark.parametrize("name, attitude, written_out, float32", [
+    ("time-weighted", "euler", False, False), ("time-weighted", "euler", True, False),
+    ("time-weighted", "quaternion", False, False), ("time-weighted", "euler", True, True)])
+def test_node_curvature_equals_interval_curvature(name, attitude, written_out, float32):
     """Trapezoidal's node-wise second-order terms (over the attitude form's
     ``nonlinear_indices`` and the bilinear disturbance) against the full Hessians of the interval function (an
-    independent computation), with a free T (its border and corner too), for both forms."""
+    independent computation), with a free T (its border and corner too), for both forms;
+    ``sqp_curvature_float32``'s to float32's rounding, returned in float64."""
     sc = jd.load_scenario(name)
     nlp = _nlp.build_nlp(sc, "trapezoidal", 6, attitude)
     Z, zT = _nlp.initial_guess(nlp, sc)
@@ -111,12 +113,17 @@ def test_node_curvature_equals_interval_curvature(name, attitude, written_out):
     @jax.jit
     def both(Z, zT, lam):
         d = _nlp.local_model(nlp, Z, zT)
-        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam, written_out)
+        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam, written_out, float32)
 
     ref, got = both(Z, zT, lam)
+    scale = float(jnp.max(jnp.abs(ref[0])))
+    tol = 1e-5 if float32 else 1e-12
     for a, b in zip(ref, got):
-        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(ref[0]))))
-    assert float(jnp.max(jnp.abs(ref[0]))) > 0.1  # the terms are not trivially zero
+        assert b.dtype == jnp.float64
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=tol, atol=tol * scale)
+    assert scale > 0.1  # the terms are not trivially zero
+    if float32:  # computed in float32 indeed: float64's agreement (1e-12) is not reached
+        assert float(jnp.max(jnp.abs(got[0] - ref[0]))) > 1e-10 * scale
 
 
 def test_gradient_of_the_optimum_matches_finite_differences(variants):
@@ -143,6 +150,7 @@ def test_infeasible_problem_is_reported(variants):
 
 @pytest.mark.parametrize("field, value", [("algorithm", "newton"), ("sqp_rho", 0.0),
                                           ("sqp_barrier_tol_factor", -1.0), ("sqp_written_out", 1),
+                                          ("sqp_curvature_float32", "yes"),
                                           ("stationarity_tol", 0.0)])
 def test_bad_options_raise(field, value):
     with pytest.raises(ValueError, match=field):
