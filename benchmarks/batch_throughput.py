@@ -53,15 +53,8 @@ from benchmarks._markdown import emit
 H200_CEILINGS = {"float64 matmul TFLOP/s": 51.0, "memory TB/s": 4.3}  # /work/shared/device/README
 
 
-def _parse(argv):
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 64])
-    ap.add_argument("--schedules", nargs="+", default=["vmap", "map", "refill"])
-    ap.add_argument("--device", default=None, help="cpu, gpu, ... (default: JAX's default backend)")
-    ap.add_argument("--host-devices", type=int, default=None,
-                    help="CPU only: split the host into this many XLA devices (jax_num_cpu_devices)")
-    ap.add_argument("--nodes", type=int, default=50)
-    ap.add_argument("--method", default="trapezoidal")
+def add_option_arguments(ap):
+    """The SolverOptions flags (read back by :func:`_options`); shared with queue_profile."""
     ap.add_argument("--algorithm", default=None, choices=("augmented-lagrangian", "sqp"),
                     help="SolverOptions.algorithm (default: SolverOptions' default)")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
@@ -84,6 +77,18 @@ def _parse(argv):
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
+
+
+def _parse(argv):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 64])
+    ap.add_argument("--schedules", nargs="+", default=["vmap", "map", "refill"])
+    ap.add_argument("--device", default=None, help="cpu, gpu, ... (default: JAX's default backend)")
+    ap.add_argument("--host-devices", type=int, default=None,
+                    help="CPU only: split the host into this many XLA devices (jax_num_cpu_devices)")
+    ap.add_argument("--nodes", type=int, default=50)
+    ap.add_argument("--method", default="trapezoidal")
+    add_option_arguments(ap)
     ap.add_argument("--scenario", default="paper")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--chunk-size", type=int, default=None,

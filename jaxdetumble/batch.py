@@ -108,14 +108,17 @@ class BatchSolution:
 
     @classmethod
     def from_solution(cls, sol: Solution) -> BatchSolution:
-        """From a Solution whose leaves have a leading batch axis (e.g. a vmapped solve)."""
-        return cls(jax.tree.map(np.asarray, sol))
+        """From a Solution whose leaves have a leading batch axis (e.g. a vmapped solve); device
+        leaves come to the host all at once (``jax.device_get`` starts every copy first)."""
+        return cls(jax.device_get(sol))
 
     @classmethod
     def concatenate(cls, parts: Sequence[BatchSolution]) -> BatchSolution:
         if not parts:
             raise ValueError("concatenate needs at least one BatchSolution")
-        return jax.tree.map(lambda *a: np.concatenate(a, axis=0), *parts)
+        if len(parts) == 1:  # one chunk: no copy (B = 100,000 holds 3.3 GB of Solutions)
+            return parts[0]
+        return jax.tree.map(lambda *a: _read_only(np.concatenate(a, axis=0)), *parts)
 
     def to_solution(self) -> Solution:
         """The batch as one Solution pytree with batched leaves (what ``vmap(solve)`` returns)."""
@@ -164,6 +167,11 @@ class BatchSolution:
 
 # ---------------------------------------------------------------------------------------------
 # The problems of a batch, as host arrays, and their padding.
+
+
+def _read_only(a):
+    a.flags.writeable = False  # as a single chunk's arrays (jax.device_get's) are
+    return a
 
 
 class Problems:
