@@ -47,7 +47,7 @@ from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
 from jaxdetumble.solution import active_bound_counts
 from jaxdetumble.solve import check_solve_args
-from jaxdetumble.solver import ALGORITHMS, HESSIANS, SolverOptions
+from jaxdetumble.solver import ALGORITHMS, HESSIANS, SolverOptions, options_from_strings
 from jaxdetumble.status import Status
 from jaxdetumble.study_report import format_vec, write_report
 
@@ -451,6 +451,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="SolverOptions.hessian (default gauss-newton; auto: the exact "
                              "Hessian where Gauss-Newton stalls, 100 %% converged on the default "
                              "distribution)")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="any other SolverOptions field, repeatable (e.g. --algorithm sqp "
+                             "--option sqp_written_out=True --option sqp_curvature_float32=True "
+                             "--option line_search_steps=3: the fastest measured on a GPU)")
     parser.add_argument("--schedule", choices=SCHEDULES, default=None,
                         help="queue (default on accelerators), map (default on the CPU), vmap, refill")
     parser.add_argument("--chunk-size", type=int, default=None,
@@ -507,7 +511,7 @@ def run(args) -> int:
     devices = jax.local_devices(backend=args.device) if args.device else jax.local_devices()
     chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian),
                                 ("algorithm", args.algorithm)) if v is not None}
-    options = SolverOptions(**chosen)
+    options = options_from_strings(args.option, **chosen)
     scenario = load_scenario(args.scenario)
     if args.verify and (note := find_verifier()[1]):
         print(f"jaxdetumble montecarlo: verification unavailable: {note}; solving only",

@@ -42,6 +42,7 @@ control flow on traced values, so ``vmap`` over problems works and each element 
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 from typing import NamedTuple
 
@@ -146,6 +147,9 @@ class SolverOptions:
         for name in ("kernel_refine", "kernel_least_squares", "sqp_written_out", "sqp_curvature_float32"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
+        if not (isinstance(self.line_search_steps, int) and not isinstance(self.line_search_steps, bool)
+                and self.line_search_steps >= 1):
+            raise ValueError(f"line_search_steps={self.line_search_steps!r} must be a positive integer")
         if self.max_iterations is not None and not self.max_iterations > 0:
             raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
         if self.stationarity_tol is not None and not self.stationarity_tol > 0:
@@ -172,6 +176,27 @@ class SolverOptions:
         if self.max_iterations is not None:
             return self.max_iterations
         return 2000 if free_time else 500
+
+
+def options_from_strings(pairs, **chosen) -> SolverOptions:
+    """SolverOptions from ``NAME=VALUE`` strings (the command line's ``--option``), on top of
+    the fields in ``chosen``: VALUE a Python literal (``1e-8``, ``3``, ``True``, ``None``) or else
+    a plain string (``fused``). A bad name or value raises ValueError naming the pair."""
+    fields = [f.name for f in dataclasses.fields(SolverOptions)]
+    for pair in pairs:
+        name, sep, text = (part.strip() for part in pair.partition("="))
+        if not sep or name not in fields:
+            raise ValueError(f"option {pair!r}: expected NAME=VALUE with NAME one of {fields}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        try:
+            SolverOptions(**{**chosen, name: value})
+        except TypeError as e:  # e.g. a string where a number belongs
+            raise ValueError(f"option {pair!r}: {name}={value!r} is not valid ({e})") from None
+        chosen[name] = value
+    return SolverOptions(**chosen)
 
 
 class Box(NamedTuple):

@@ -83,6 +83,15 @@ def test_a_different_study_in_the_same_directory_is_refused(study, capsys):
     assert "differs in ['seed']" in capsys.readouterr().err
 
 
+def test_a_bad_solver_option_is_refused(tmp_path, capsys):
+    """``--option NAME=VALUE`` reaches SolverOptions: a bad one ends with exit status 2 and a
+    message naming it, before any work."""
+    rc = cli.main(["montecarlo", "--n", "2", "--out", str(tmp_path), "--option", "line_search_steps=0"] + ARGS)
+    assert rc == 2
+    assert "line_search_steps=0" in capsys.readouterr().err
+    assert not (tmp_path / "samples.csv").exists()
+
+
 def test_quaternion_study(tmp_path, scenario):
     """--attitude quaternion reaches the solver (the report and study.json name it, the
     quaternion solves of the samples are reproduced), and the Euler form refuses the study's

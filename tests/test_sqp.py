@@ -151,10 +151,27 @@ def test_infeasible_problem_is_reported(variants):
 @pytest.mark.parametrize("field, value", [("algorithm", "newton"), ("sqp_rho", 0.0),
                                           ("sqp_barrier_tol_factor", -1.0), ("sqp_written_out", 1),
                                           ("sqp_curvature_float32", "yes"),
-                                          ("stationarity_tol", 0.0)])
+                                          ("stationarity_tol", 0.0), ("line_search_steps", 0),
+                                          ("line_search_steps", 2.5)])
 def test_bad_options_raise(field, value):
     with pytest.raises(ValueError, match=field):
         jd.SolverOptions(**{field: value})
+
+
+def test_options_from_strings():
+    """The command line's ``--option NAME=VALUE``: Python literals typed as Python reads them,
+    plain words as strings; a bad name or value is a ValueError naming it."""
+    from jaxdetumble.solver import options_from_strings
+
+    o = options_from_strings(["sqp_written_out=True", "line_search_steps=3", " sqp_rho = 1e6",
+                              "linear_solver=scan", "max_iterations=None"], algorithm="sqp")
+    assert (o.algorithm, o.sqp_written_out, o.line_search_steps, o.sqp_rho, o.linear_solver,
+            o.max_iterations) == ("sqp", True, 3, 1e6, "scan", None)
+    assert type(o.line_search_steps) is int and type(o.sqp_rho) is float
+    for pair, match in [("bogus=1", "bogus"), ("sqp_rho", "sqp_rho"), ("sqp_written_out=yes", "sqp_written_out"),
+                        ("rho0=abc", "rho0"), ("line_search_steps=0", "line_search_steps")]:
+        with pytest.raises(ValueError, match=match):
+            options_from_strings([pair])
 
 
 def test_stationarity_tolerance_defaults_by_algorithm():
