@@ -401,7 +401,8 @@ QUEUE_CHUNK_MAX, QUEUE_WIDTH_MAX = 131072, 8192
 def queue_chunk_default(device) -> int:
     """The accelerator's default queue chunk: the largest power of two up to QUEUE_CHUNK_MAX
     whose problems and lanes (a quarter of the chunk, at most QUEUE_WIDTH_MAX) fit in 30 % of
-    the device's memory (16384 where the device does not say). Every chunk ends in a tail of
+    the device's memory (16384 where the device does not say; ``BatchSolver.solve`` has two
+    chunks on the device at once). Every chunk ends in a tail of
     up to ``max_iterations`` narrow steps, so one large chunk beats several small ones
     (benchmarks/queue_model.py: B = 100,000 about twice as fast in one chunk as in chunks of
     16384)."""
@@ -583,31 +584,45 @@ class BatchSolver:
         if self.schedule == "refill":
             yield from self._solve_refill(problems, ranges, progress)
             return
-        for a, b in ranges:
-            for c in range(a, b, self.chunk_size):
-                d = min(b, c + self.chunk_size)
-                idx = np.arange(c, c + self.chunk_size)
-                idx[idx >= d] = -1
-                host_scen = problems.rows(idx)
-                scen = self._put(host_scen)
-                fn = self.compiled_chunk(scen)
-                if self.schedule == "queue":
-                    out, lane_steps, *tail = fn(scen)
-                    sol = BatchSolution.from_solution(out)
-                    self.steps_executed += int(np.sum(np.asarray(lane_steps)))
-                    if tail:
-                        sol = self._finish_on_host(sol, tail[0], host_scen)
-                else:
-                    sol = BatchSolution.from_solution(fn(scen))
-                    self.steps_executed += self._lockstep_steps(sol.stats.gn_iterations)
-                part = sol[: d - c]
-                if progress is not None:
-                    progress.update(d - c)
-                if c == a:
-                    parts = [part]
-                else:
-                    parts.append(part)
-            yield a, b, BatchSolution.concatenate(parts)
+        # Chunk k + 1 is dispatched before chunk k is collected: the device solves it while the
+        # host brings chunk k's Solutions back and the caller handles the range it completes
+        # (e.g. writes it to disk); two chunks are on the device at once.
+        jobs = [(a, b, c, min(b, c + self.chunk_size)) for a, b in ranges
+                for c in range(a, b, self.chunk_size)]
+        if not jobs:
+            return
+        ahead = self._launch(problems, jobs[0])
+        for k, (a, b, c, d) in enumerate(jobs):
+            current, ahead = ahead, self._launch(problems, jobs[k + 1]) if k + 1 < len(jobs) else None
+            part = self._collect(*current)[: d - c]
+            if progress is not None:
+                progress.update(d - c)
+            parts = [part] if c == a else parts + [part]
+            if d == b:
+                yield a, b, BatchSolution.concatenate(parts)
+
+    def _launch(self, problems, job):
+        """Dispatch one chunk (``job = (a, b, c, d)``: rows c..d of range a..b), asynchronously:
+        ``(host rows, outputs)``, the outputs still being computed."""
+        _, _, c, d = job
+        idx = np.arange(c, c + self.chunk_size)
+        idx[idx >= d] = -1
+        host_scen = problems.rows(idx)
+        scen = self._put(host_scen)
+        return host_scen, self.compiled_chunk(scen)(scen)
+
+    def _collect(self, host_scen, out) -> BatchSolution:
+        """A launched chunk's Solutions on the host (waits for it)."""
+        if self.schedule == "queue":
+            out, lane_steps, *tail = out
+            sol = BatchSolution.from_solution(out)
+            self.steps_executed += int(np.sum(np.asarray(lane_steps)))
+            if tail:
+                sol = self._finish_on_host(sol, tail[0], host_scen)
+            return sol
+        sol = BatchSolution.from_solution(out)
+        self.steps_executed += self._lockstep_steps(sol.stats.gn_iterations)
+        return sol
 
     def _finish_on_host(self, sol: BatchSolution, tail, host_scen) -> BatchSolution:
         """Finish the problems the queue handed back (``tail``: its last lanes' problems,

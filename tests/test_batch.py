@@ -161,6 +161,23 @@ def test_schedules_agree(batch, singles, schedule, kw):
         assert lock_steps(iters, kw["width"], chunk=kw["chunk_size"]).sum() == solver.steps_executed
 
 
+def test_chunks_are_pipelined(batch, singles, monkeypatch):
+    """``BatchSolver.solve`` dispatches chunk k + 1 before it collects chunk k (the device works
+    while the host fetches and the caller writes), and still yields every range, in the order
+    asked, with the rows of a solve alone."""
+    solver = BatchSolver(nodes=N, schedule="map", chunk_size=4)  # test_schedules_agree's program
+    events = []
+    launch, collect = solver._launch, solver._collect
+    monkeypatch.setattr(solver, "_launch", lambda p, job: events.append(("launch", job[2])) or launch(p, job))
+    monkeypatch.setattr(solver, "_collect", lambda *a: events.append(("collect",)) or collect(*a))
+    out = list(solver.solve(Problems(batch), [(4, 6), (0, 6)]))
+    assert [(a, b) for a, b, _ in out] == [(4, 6), (0, 6)]
+    assert events == [("launch", 4), ("launch", 0), ("collect",), ("launch", 4), ("collect",), ("collect",)]
+    _assert_same(out[1][2], singles, "pipelined")
+    np.testing.assert_array_equal(out[0][2].cost, out[1][2].cost[4:])
+    assert not out[1][2].cost.flags.writeable  # a result, read-only as one chunk's is
+
+
 def test_queue_tail_compaction(batch, singles):
     """The queue's tail phases: 8 lanes over a chunk of 8 (6 problems and 2 NaN pads), compacted
     to 1 lane once only one problem runs (queue_widths(8, 1) = (8, 1)), equal the one-by-one
