@@ -57,6 +57,9 @@
 #   bash benchmarks/gpu_run.sh sqpf   step_profile of the SQP's step and curvature at B = 8192,
 #                                     then B = 100,000 in one chunk: the written-out SQP, with
 #                                     sqp_curvature_float32, with 3 trial lengths, both (7 min)
+#   bash benchmarks/gpu_run.sh pipe   the SQP with its GPU options: queue_profile at B = 100,000 (one
+#                                     chunk), then B = 200,000 in two chunks of 100,000 (the second
+#                                     dispatched before the first is fetched; about 6 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -116,6 +119,13 @@ fi
 if [ "$PART" = sqp2 ]; then  # the SQP and the augmented Lagrangian alone (about 3.5 minutes)
   bt 100 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
   bt 80 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = pipe ]; then  # one chunk profiled, then two chunks pipelined (about 6 minutes)
+  G=(--algorithm sqp --sqp-written-out --sqp-curvature-float32 --line-search-steps 3)
+  timeout 250 python3 -m benchmarks.queue_profile --device gpu --batch-size 100000 --width 8192 "${G[@]}" \
+    --results "$OUT/queue_profile.md" >> "$LOG" 2>&1
+  bt 150 q200k_two_chunks queue --batch-sizes 200000 --chunk-size 100000 --repeats 1 --no-ceilings --no-flops "${G[@]}"
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = sqpf ]; then  # where the SQP step's time goes at the queue's width (B = 8192), then
