@@ -19,6 +19,29 @@ COMMANDS = {
 }
 
 
+def add_solver_arguments(parser: argparse.ArgumentParser) -> None:
+    """The SolverOptions flags that the subcommands share: ``--algorithm``, ``--option``."""
+    from jaxdetumble.solver import ALGORITHMS
+
+    parser.add_argument("--algorithm", default=None, choices=ALGORITHMS,
+                        help="SolverOptions.algorithm (default augmented-lagrangian; sqp: the "
+                             "defects kept as constraints, the exact Hessian of the Lagrangian)")
+    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                        help="any other SolverOptions field, repeatable (e.g. --algorithm sqp "
+                             "--option sqp_written_out=True --option sqp_curvature_float32=True "
+                             "--option line_search_steps=3: the fastest measured on a GPU)")
+
+
+def solver_options(args, **chosen):
+    """The SolverOptions of ``add_solver_arguments``'s flags on top of the subcommand's own
+    fields in ``chosen`` (ValueError naming a bad one)."""
+    from jaxdetumble.solver import options_from_strings
+
+    if args.algorithm is not None:
+        chosen["algorithm"] = args.algorithm
+    return options_from_strings(args.option, **chosen)
+
+
 def _parser(modules) -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="jaxdetumble", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)

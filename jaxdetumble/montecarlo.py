@@ -41,13 +41,14 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdetumble.attitude import ATTITUDES
+from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.batch import SCHEDULES, BatchSolution, BatchSolver, Problems, progress_bar
 from jaxdetumble.dynamics import world_inertia
 from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
 from jaxdetumble.solution import active_bound_counts
 from jaxdetumble.solve import check_solve_args
-from jaxdetumble.solver import ALGORITHMS, HESSIANS, SolverOptions, options_from_strings
+from jaxdetumble.solver import HESSIANS, SolverOptions
 from jaxdetumble.status import Status
 from jaxdetumble.study_report import format_vec, write_report
 
@@ -444,17 +445,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="attitude form of the transcription (default euler, the paper's)")
     parser.add_argument("--max-iterations", type=int, default=None,
                         help="solver iteration limit (default: SolverOptions)")
-    parser.add_argument("--algorithm", default=None, choices=ALGORITHMS,
-                        help="SolverOptions.algorithm (default augmented-lagrangian; sqp: the "
-                             "defects kept as constraints, the exact Hessian of the Lagrangian)")
+    add_solver_arguments(parser)
     parser.add_argument("--hessian", default=None, choices=HESSIANS,
                         help="SolverOptions.hessian (default gauss-newton; auto: the exact "
                              "Hessian where Gauss-Newton stalls, 100 %% converged on the default "
                              "distribution)")
-    parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
-                        help="any other SolverOptions field, repeatable (e.g. --algorithm sqp "
-                             "--option sqp_written_out=True --option sqp_curvature_float32=True "
-                             "--option line_search_steps=3: the fastest measured on a GPU)")
     parser.add_argument("--schedule", choices=SCHEDULES, default=None,
                         help="queue (default on accelerators), map (default on the CPU), vmap, refill")
     parser.add_argument("--chunk-size", type=int, default=None,
@@ -509,9 +504,9 @@ def run(args) -> int:
         jax.distributed.initialize(coordinator_address=args.coordinator,
                                    num_processes=args.num_processes, process_id=args.process_id)
     devices = jax.local_devices(backend=args.device) if args.device else jax.local_devices()
-    chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian),
-                                ("algorithm", args.algorithm)) if v is not None}
-    options = options_from_strings(args.option, **chosen)
+    chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian))
+              if v is not None}
+    options = solver_options(args, **chosen)
     scenario = load_scenario(args.scenario)
     if args.verify and (note := find_verifier()[1]):
         print(f"jaxdetumble montecarlo: verification unavailable: {note}; solving only",

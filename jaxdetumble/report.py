@@ -11,8 +11,9 @@ import jax
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.solve import check_solve_args, _solve
-from jaxdetumble.solver import ALGORITHMS, SolverOptions
+from jaxdetumble.solver import SolverOptions
 from jaxdetumble.attitude import ATTITUDES
+from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.transcription import METHODS
 
 
@@ -24,9 +25,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="attitude form: euler (the paper's) or quaternion (singularity-free)")
     p.add_argument("--out", default="out", help="output directory")
     p.add_argument("--no-robot", action="store_true", help="skip the arm motion and Fig. 2")
-    p.add_argument("--algorithm", default=None, choices=ALGORITHMS,
-                   help="SolverOptions.algorithm (default augmented-lagrangian; sqp: the "
-                        "defects kept as constraints, the exact Hessian of the Lagrangian)")
+    add_solver_arguments(p)
 
 
 def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude="euler"):
@@ -45,7 +44,7 @@ def run(args) -> int:
     if args.nodes < 2:
         raise ValueError(f"--nodes={args.nodes} must be at least 2")
     scenario = load_scenario(args.scenario)
-    options = SolverOptions() if args.algorithm is None else SolverOptions(algorithm=args.algorithm)
+    options = solver_options(args)
     solution, t_compile, t_solve = timed_solve(scenario, args.method, args.nodes, options, args.attitude)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -174,6 +174,16 @@ def test_options_from_strings():
             options_from_strings([pair])
 
 
+def test_solve_command_refuses_a_bad_option(tmp_path, capsys):
+    """``jaxdetumble solve --option``: a bad field ends with exit status 2 and names it."""
+    from jaxdetumble import cli
+
+    rc = cli.main(["solve", "--nodes", str(N), "--option", "sqp_rho=-1", "--out", str(tmp_path)])
+    assert rc == 2
+    assert "sqp_rho=-1" in capsys.readouterr().err
+    assert not (tmp_path / "solution.json").exists()
+
+
 def test_stationarity_tolerance_defaults_by_algorithm():
     assert jd.SolverOptions(algorithm="sqp").kkt_tol == 1e-9
     assert jd.SolverOptions(algorithm="augmented-lagrangian").kkt_tol == 1e-7
