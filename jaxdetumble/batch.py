@@ -597,7 +597,8 @@ class BatchSolver:
             part = self._collect(*current)[: d - c]
             if progress is not None:
                 progress.update(d - c)
-            parts = [part] if c == a else parts + [part]
+            parts = [] if c == a else parts
+            parts.append(part)
             if d == b:
                 yield a, b, BatchSolution.concatenate(parts)
 
