@@ -154,7 +154,7 @@ def main(argv=None):
               f"{rest:.3f}", f"{rest / wall:.1%}"],
              ["the host (solve_batch minus the chunk)", "", "", "", f"{wall - chunk:.3f}",
               f"{(wall - chunk) / wall:.1%}"],
-             *([f"  {k}", "", "", "", f"{v:.3f}", f"{v / wall:.1%}"] for k, v in host.items()),
+             *([f"  {part}", "", "", "", f"{v:.3f}", f"{v / wall:.1%}"] for part, v in host.items()),
              ["solve_batch, warm (measured)", len(widths), "", "", f"{wall:.3f}", "100%"],
              ["solve_batch, the program's first execution (measured)", "", "", "", f"{cold:.3f}",
               f"{cold / wall:.1%}"],

@@ -165,13 +165,13 @@ class BatchSolution:
         return np.max(np.linalg.norm(self.disturbance[..., 3:], axis=-1), axis=-1)
 
 
-# ---------------------------------------------------------------------------------------------
-# The problems of a batch, as host arrays, and their padding.
-
-
 def _read_only(a):
     a.flags.writeable = False  # as a single chunk's arrays (jax.device_get's) are
     return a
+
+
+# ---------------------------------------------------------------------------------------------
+# The problems of a batch, as host arrays, and their padding.
 
 
 class Problems:

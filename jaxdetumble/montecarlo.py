@@ -41,8 +41,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxdetumble.attitude import ATTITUDES
-from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.batch import SCHEDULES, BatchSolution, BatchSolver, Problems, progress_bar
+from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.dynamics import world_inertia
 from jaxdetumble.sampling import sample_scenarios
 from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
