@@ -4,8 +4,9 @@ For each schedule (``vmap``, ``map``, ``refill``, ``queue``; see :mod:`jaxdetumb
 batch size B, the first B samples of the default Monte-Carlo distribution (seed ``--seed``) are
 solved with ``jaxdetumble.solve_batch`` on ``--device``; reported per row:
 
-- compile s (ahead-of-time ``lower().compile()`` of every program the run needed, not timed in
-  the throughput) and wall s (median of ``--repeats`` warm runs; with 0 repeats the cold run
+- compile s (ahead-of-time ``lower().compile()`` of every program the run needed, and on an
+  accelerator the one-time reservation of pinned host memory for the results,
+  ``host_transfer.reserve``; not timed in the throughput) and wall s (median of ``--repeats`` warm runs; with 0 repeats the cold run
   minus its compile time), converged / B, **solved/s** = converged problems per wall second;
 - iterations (mean / max Gauss-Newton steps) and the lock-step efficiency: the steps the problems
   needed (``sum(iterations + 1)``) over the problem-steps the device computed (a vmapped loop
@@ -223,6 +224,7 @@ def bench_jax(jax, jaxdetumble, scenario, x0, schedule, B, args, devices, per_st
         "mem_per_problem": mem_per,
         "flops_per_s": flops * executed / wall, "bytes_per_s": nbytes * executed / wall,
         "host_tail": solver.host_tail, "host_steps": solver.host_steps,
+        "first_s": cold - compile_s,  # the program's first execution (compile and setup excluded)
         "bs": bs,
     }
 
@@ -358,7 +360,8 @@ def main(argv=None):
                 rows.append(r)
                 print(f"{schedule} B={B}: {r['solved_per_s']:.2f} solved/s "
                       f"({r['converged']}/{B}, wall {r['wall_s']:.2f} s, compile {r['compile_s']:.1f} s, "
-                      f"host tail {r['host_tail']}: {r['host_steps']} host steps)",
+                      f"host tail {r['host_tail']}: {r['host_steps']} host steps; first execution "
+                      f"{r['first_s']:.2f} s: {r['converged'] / r['first_s']:.2f} solved/s)",
                       file=sys.stderr, flush=True)
         head = ["solver", "schedule", "B", "chunk", "width/dev", "devices", "compile s", "wall s",
                 "converged", "**solved/s**", "iters mean/max", "lock-step eff.", "mem/problem",

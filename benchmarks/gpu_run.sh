@@ -60,6 +60,11 @@
 #   bash benchmarks/gpu_run.sh pipe   the SQP with its GPU options: queue_profile at B = 100,000 (one
 #                                     chunk), then B = 200,000 in two chunks of 100,000 (the second
 #                                     dispatched before the first is fetched; about 6 minutes)
+#   bash benchmarks/gpu_run.sh pinned session 22's pinned host memory (host_transfer): the ways of
+#                                     fetching B = 100,000 Solutions (transfer_profile), then the SQP
+#                                     with its GPU options: queue_profile at B = 100,000 (first
+#                                     execution, warm with the previous result held, and freed), then
+#                                     batch_throughput warm at B = 100,000 and 10,000 (about 7 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -119,6 +124,16 @@ fi
 if [ "$PART" = sqp2 ]; then  # the SQP and the augmented Lagrangian alone (about 3.5 minutes)
   bt 100 queue_sqp queue --algorithm sqp --no-ceilings --no-flops
   bt 80 queue_al queue --algorithm augmented-lagrangian --no-ceilings --no-flops
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = pinned ]; then  # the Solutions through pinned host memory (about 7 minutes)
+  G=(--algorithm sqp --sqp-written-out --sqp-curvature-float32 --line-search-steps 3)
+  timeout 80 python3 -m benchmarks.transfer_profile --device gpu --batch-size 100000 \
+    --results "$OUT/transfer_profile.md" >> "$LOG" 2>&1
+  timeout 200 python3 -m benchmarks.queue_profile --device gpu --batch-size 100000 --width 8192 "${G[@]}" \
+    --results "$OUT/queue_profile.md" >> "$LOG" 2>&1
+  bt 110 q100k_pinned queue --batch-sizes 100000 --chunk-size 100000 --repeats 1 --no-ceilings --no-flops "${G[@]}"
+  bt 80 q10k_pinned queue --repeats 1 --no-ceilings --no-flops "${G[@]}"
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = pipe ]; then  # one chunk profiled, then two chunks pipelined (about 6 minutes)

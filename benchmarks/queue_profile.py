@@ -20,7 +20,8 @@
    queue's bookkeeping: row selects, the final-state scatter, admissions, compactions;
    preparation and Solutions) and the host's share (``solve_batch`` minus the chunk: building
    the rows, transfers, numpy), with the host's parts timed apart: the rows to the device, the
-   Solutions to the host (all at once, and leaf by leaf), one host copy of them. The step times
+   Solutions to the host (through pinned host memory, as ``BatchSolution.from_solution``; and
+   with ``jax.device_get``, as before session 22). The step times
    are measured apart from the queue, so the split is an estimate; the two walls are measured.
 """
 
@@ -74,6 +75,7 @@ def main(argv=None):
         jax.config.update("jax_platforms", "cpu")
     import jaxdetumble as jd
     from jaxdetumble import batch as _batch
+    from jaxdetumble.host_transfer import to_host
 
     from benchmarks.queue_model import queue_replay
 
@@ -88,37 +90,51 @@ def main(argv=None):
     problems = _batch.Problems(sc, x0)
     scen = solver._put(problems.rows(np.arange(B)))
     fn = solver.compiled_chunk(scen)
-    compile_s = sum(solver.compile_seconds.values())
 
-    walls = []
+    # The first two calls run while the previous result is held (as in a script that keeps it).
+    walls, compiles = [], []  # compiles: JAX's tracing and compiling inside the calls
+
+    def listen(event, duration, **_):
+        if event.startswith("/jax/core/compile/"):
+            compiles.append((len(walls), event, duration))
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
     for _ in range(2):  # the program's first execution (cold), then a second (warm)
         solver.steps_executed = 0
         t0 = time.perf_counter()
         bs = jd.solve_batch(sc, x0, "trapezoidal", 50, opts, solver=solver)
         walls.append(time.perf_counter() - t0)
-    cold, wall = walls
+    jax.monitoring.unregister_event_duration_listener(listen)
+    # The first launch reserved pinned host memory (host_transfer.reserve): setup, like the compile
+    reserve_s = solver.compile_seconds.get("pinned host memory", 0.0)
+    compile_s = sum(solver.compile_seconds.values()) - reserve_s
+    cold, wall = walls[0] - reserve_s, walls[1]
+    del bs  # a third call with the previous result freed: its page-locked blocks free to reuse
+    solver.steps_executed = 0
+    t0 = time.perf_counter()
+    bs = jd.solve_batch(sc, x0, "trapezoidal", 50, opts, solver=solver)
+    freed = time.perf_counter() - t0
+    first_compile = sum(d for k, _, d in compiles if k == 0)
+    n_first = sum(1 for k, e, _ in compiles if k == 0 and e.endswith("backend_compile_duration"))
+    warm_compile = sum(d for k, _, d in compiles if k == 1)
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(scen))
     chunk = time.perf_counter() - t0
-    # The host's share, part by part: the rows to the device, the Solutions back (all leaves'
-    # copies started at once, as BatchSolution.from_solution; then one leaf after another, as
-    # before session 21, on a fresh result), one host copy of them (what concatenating a
-    # single chunk cost before session 21).
+    # The host's share, part by part: the rows to the device, the Solutions back (through
+    # pinned host memory, as BatchSolution.from_solution since session 22; then with
+    # jax.device_get's pageable copies, as before, on a fresh result).
     host = {}
     t0 = time.perf_counter()
     jax.block_until_ready(solver._put(problems.rows(np.arange(B))))
     host["the rows, built and put on the device"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    got = jax.device_get(out)
-    host["the Solutions to the host (jax.device_get)"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.tree.map(np.copy, got)
-    host["one host copy of the Solutions"] = time.perf_counter() - t0
+    got = to_host(out)
+    host["the Solutions to the host (host_transfer.to_host)"] = time.perf_counter() - t0
     del out, got
     out = jax.block_until_ready(fn(scen))
     t0 = time.perf_counter()
-    jax.tree.map(np.asarray, out)
-    host["the Solutions to the host, leaf by leaf (np.asarray)"] = time.perf_counter() - t0
+    jax.device_get(out)
+    host["the Solutions to the host with jax.device_get (before session 22)"] = time.perf_counter() - t0
     del out
     nbytes = sum(a.nbytes for a in jax.tree.leaves(bs.solution) if hasattr(a, "nbytes"))
 
@@ -158,6 +174,8 @@ def main(argv=None):
              ["solve_batch, warm (measured)", len(widths), "", "", f"{wall:.3f}", "100%"],
              ["solve_batch, the program's first execution (measured)", "", "", "", f"{cold:.3f}",
               f"{cold / wall:.1%}"],
+             ["solve_batch, warm, the previous result freed first (measured)", "", "", "",
+              f"{freed:.3f}", f"{freed / wall:.1%}"],
              ["the chunk's call alone (measured)", "", "", "", f"{chunk:.3f}", f"{chunk / wall:.1%}"]]
     lines = [
         f"## queue_profile, {datetime.datetime.now().isoformat(timespec='seconds')}",
@@ -169,6 +187,11 @@ def main(argv=None):
         f"{bs.n_converged / cold:.2f} at the program's first execution (compile excluded); steps mean {it.mean():.2f}, max {it.max()}; compile {compile_s:.1f} s; "
         f"lane-steps {solver.steps_executed} (useful {int((it + 1).sum())}: "
         f"{(it + 1).sum() / solver.steps_executed:.1%})",
+        f"- pinned host memory reserved at the first launch (two chunks' Solutions): "
+        f"{reserve_s:.3f} s, subtracted from the first execution as the compile is",
+        f"- JAX's tracing and compiling inside solve_batch (small helpers; the chunk was "
+        f"compiled before): {first_compile:.3f} s at the first execution ({n_first} backend "
+        f"compiles), {warm_compile:.3f} s in the warm one",
         f"- the Solutions: {nbytes / 1e9:.2f} GB ({nbytes / B / 1e3:.1f} kB a problem); the host's "
         "parts below are timed apart (after the run), not inside solve_batch",
         f"- a step at width {W}, one problem shared by every lane (as step_profile): "

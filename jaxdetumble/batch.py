@@ -69,11 +69,13 @@ import numpy as np
 from jax import lax
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxdetumble import host_transfer
 from jaxdetumble import nlp as _nlp
+from jaxdetumble import small3
 from jaxdetumble import solver as _solver
 from jaxdetumble.attitude import get_attitude
 from jaxdetumble.dynamics import STATE_DIM
-from jaxdetumble.rotations import rate_matrix
+from jaxdetumble.rotations import rate_entries
 from jaxdetumble.solution import Solution
 from jaxdetumble.solve import check_solve_args, solution_from_state
 from jaxdetumble.status import Status
@@ -109,8 +111,9 @@ class BatchSolution:
     @classmethod
     def from_solution(cls, sol: Solution) -> BatchSolution:
         """From a Solution whose leaves have a leading batch axis (e.g. a vmapped solve); device
-        leaves come to the host all at once (``jax.device_get`` starts every copy first)."""
-        return cls(jax.device_get(sol))
+        leaves come to the host all at once, through pinned host memory on an accelerator
+        (:func:`jaxdetumble.host_transfer.to_host`)."""
+        return cls(host_transfer.to_host(sol))
 
     @classmethod
     def concatenate(cls, parts: Sequence[BatchSolution]) -> BatchSolution:
@@ -118,7 +121,7 @@ class BatchSolution:
             raise ValueError("concatenate needs at least one BatchSolution")
         if len(parts) == 1:  # one chunk: no copy (B = 100,000 holds 3.3 GB of Solutions)
             return parts[0]
-        return jax.tree.map(lambda *a: _read_only(np.concatenate(a, axis=0)), *parts)
+        return jax.tree.map(lambda *a: host_transfer.read_only(np.concatenate(a, axis=0)), *parts)
 
     def to_solution(self) -> Solution:
         """The batch as one Solution pytree with batched leaves (what ``vmap(solve)`` returns)."""
@@ -163,11 +166,6 @@ class BatchSolution:
     def peak_torque(self) -> np.ndarray:
         """(B,) max_t |tau_dis(t)| (N m), about the base origin."""
         return np.max(np.linalg.norm(self.disturbance[..., 3:], axis=-1), axis=-1)
-
-
-def _read_only(a):
-    a.flags.writeable = False  # as a single chunk's arrays (jax.device_get's) are
-    return a
 
 
 # ---------------------------------------------------------------------------------------------
@@ -229,8 +227,10 @@ class Problems:
 
 
 def _motion_from_states(x0):
+    """omega0 = N(psi) psidot (paper eq. 8) of every row, in numpy: no device work, and nothing
+    compiled per shape at a study's first chunk."""
     psi, psidot = x0[:, 3:6], x0[:, 9:12]
-    omega = np.asarray(jax.vmap(lambda a, b: rate_matrix(a) @ b)(psi, psidot))
+    omega = np.stack(small3.mv(rate_entries(psi.T, np), psidot.T), axis=-1)
     return dict(p0=x0[:, 0:3], psi0=psi, v0=x0[:, 6:9], omega0=omega)
 
 
@@ -591,10 +591,14 @@ class BatchSolver:
                 for c in range(a, b, self.chunk_size)]
         if not jobs:
             return
-        ahead = self._launch(problems, jobs[0])
+        # A chunk that is a whole range, collected with no other chunk running, comes back
+        # through pinned host memory (host_transfer), reserved before the first chunk runs;
+        # the others (concatenated, or fetched while the next chunk runs) through pageable.
+        whole = [c == a and d == b for a, b, c, d in jobs]
+        ahead = self._launch(problems, jobs[0], reserve=any(whole))
         for k, (a, b, c, d) in enumerate(jobs):
             current, ahead = ahead, self._launch(problems, jobs[k + 1]) if k + 1 < len(jobs) else None
-            part = self._collect(*current)[: d - c]
+            part = self._collect(*current, pinned=whole[k] and ahead is None)[: d - c]
             if progress is not None:
                 progress.update(d - c)
             parts = [] if c == a else parts
@@ -602,26 +606,36 @@ class BatchSolver:
             if d == b:
                 yield a, b, BatchSolution.concatenate(parts)
 
-    def _launch(self, problems, job):
+    def _launch(self, problems, job, reserve=False):
         """Dispatch one chunk (``job = (a, b, c, d)``: rows c..d of range a..b), asynchronously:
-        ``(host rows, outputs)``, the outputs still being computed."""
+        ``(host rows, outputs)``, the outputs still being computed. ``reserve``: first have the
+        host allocator hold pinned memory for two chunks' Solutions (once per process and
+        shape; its time is recorded in ``compile_seconds``)."""
         _, _, c, d = job
         idx = np.arange(c, c + self.chunk_size)
         idx[idx >= d] = -1
         host_scen = problems.rows(idx)
         scen = self._put(host_scen)
-        return host_scen, self.compiled_chunk(scen)(scen)
+        fn = self.compiled_chunk(scen)
+        if reserve:
+            t0 = time.perf_counter()
+            shapes = fn.out_info[0] if self.schedule == "queue" else fn.out_info
+            if host_transfer.reserve(shapes):
+                self.compile_seconds["pinned host memory"] = time.perf_counter() - t0
+        return host_scen, fn(scen)
 
-    def _collect(self, host_scen, out) -> BatchSolution:
-        """A launched chunk's Solutions on the host (waits for it)."""
+    def _collect(self, host_scen, out, pinned=False) -> BatchSolution:
+        """A launched chunk's Solutions on the host (waits for it); ``pinned``: through pinned
+        host memory where the device has it."""
+        fetch = lambda sol: BatchSolution(host_transfer.to_host(sol, None if pinned else False))  # noqa: E731
         if self.schedule == "queue":
             out, lane_steps, *tail = out
-            sol = BatchSolution.from_solution(out)
+            sol = fetch(out)
             self.steps_executed += int(np.sum(np.asarray(lane_steps)))
             if tail:
                 sol = self._finish_on_host(sol, tail[0], host_scen)
             return sol
-        sol = BatchSolution.from_solution(out)
+        sol = fetch(out)
         self.steps_executed += self._lockstep_steps(sol.stats.gn_iterations)
         return sol
 

@@ -40,8 +40,8 @@ def rotation_matrix(psi):
     return rot_z(psi[0]) @ rot_y(psi[1]) @ rot_x(psi[2])
 
 
-def _trig(psi):
-    return jnp.sin(psi[0]), jnp.cos(psi[0]), jnp.sin(psi[1]), jnp.cos(psi[1])
+def _trig(psi, xp=jnp):
+    return xp.sin(psi[0]), xp.cos(psi[0]), xp.sin(psi[1]), xp.cos(psi[1])
 
 
 def _array(entries, like):
@@ -59,9 +59,9 @@ def rotation_entries(psi):
             (-sb, cb * sg, cb * cg))
 
 
-def rate_entries(psi):
-    """N(psi) as nested tuples."""
-    sa, ca, sb, cb = _trig(psi)
+def rate_entries(psi, xp=jnp):
+    """N(psi) as nested tuples (``xp=numpy``: numpy entries, computed on the host)."""
+    sa, ca, sb, cb = _trig(psi, xp)
     return (0.0, -sa, ca * cb), (0.0, ca, sa * cb), (1.0, 0.0, -sb)
 
 

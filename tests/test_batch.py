@@ -164,18 +164,25 @@ def test_schedules_agree(batch, singles, schedule, kw):
 def test_chunks_are_pipelined(batch, singles, monkeypatch):
     """``BatchSolver.solve`` dispatches chunk k + 1 before it collects chunk k (the device works
     while the host fetches and the caller writes), and still yields every range, in the order
-    asked, with the rows of a solve alone."""
+    asked, with the rows of a solve alone. Pinned host memory is reserved at the first launch
+    and used only for a chunk that is a whole range collected with no other chunk running."""
     solver = BatchSolver(nodes=N, schedule="map", chunk_size=4)  # test_schedules_agree's program
     events = []
     launch, collect = solver._launch, solver._collect
-    monkeypatch.setattr(solver, "_launch", lambda p, job: events.append(("launch", job[2])) or launch(p, job))
-    monkeypatch.setattr(solver, "_collect", lambda *a: events.append(("collect",)) or collect(*a))
-    out = list(solver.solve(Problems(batch), [(4, 6), (0, 6)]))
-    assert [(a, b) for a, b, _ in out] == [(4, 6), (0, 6)]
-    assert events == [("launch", 4), ("launch", 0), ("collect",), ("launch", 4), ("collect",), ("collect",)]
+    monkeypatch.setattr(solver, "_launch", lambda p, job, reserve=False: events.append(
+        ("launch", job[2], reserve)) or launch(p, job, reserve))
+    monkeypatch.setattr(solver, "_collect", lambda *a, pinned: events.append(
+        ("collect", pinned)) or collect(*a, pinned=pinned))
+    out = list(solver.solve(Problems(batch), [(4, 6), (0, 6), (0, 4)]))
+    assert [(a, b) for a, b, _ in out] == [(4, 6), (0, 6), (0, 4)]
+    assert events == [("launch", 4, True), ("launch", 0, False), ("collect", False),
+                      ("launch", 4, False), ("collect", False), ("launch", 0, False),
+                      ("collect", False), ("collect", True)]
     _assert_same(out[1][2], singles, "pipelined")
     np.testing.assert_array_equal(out[0][2].cost, out[1][2].cost[4:])
+    np.testing.assert_array_equal(out[2][2].cost, out[1][2].cost[:4])
     assert not out[1][2].cost.flags.writeable  # a result, read-only as one chunk's is
+    assert "pinned host memory" not in solver.compile_seconds  # the CPU: nothing to reserve
 
 
 def test_queue_tail_compaction(batch, singles):
