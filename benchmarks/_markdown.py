@@ -9,3 +9,9 @@ def emit(text: str, results: str | None) -> None:
     if results:
         with open(results, "a") as fh:
             fh.write("\n" + text)
+
+
+def table(head: list[str], rows) -> list[str]:
+    """The lines of a markdown table: ``head``, the rule, one line a row (cells through str)."""
+    return ["| " + " | ".join(head) + " |", "|" + " --- |" * len(head),
+            *("| " + " | ".join(str(c) for c in r) + " |" for r in rows)]

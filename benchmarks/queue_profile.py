@@ -36,7 +36,8 @@ import time
 
 import numpy as np
 
-from benchmarks._markdown import emit
+from benchmarks._jax_setup import start_jax
+from benchmarks._markdown import emit, table
 from benchmarks.batch_throughput import _options, add_option_arguments
 
 
@@ -68,11 +69,7 @@ def _median_time(fn, *args, repeats):
 
 def main(argv=None):
     args = _parse(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    if args.device == "cpu":
-        jax.config.update("jax_platforms", "cpu")
+    jax = start_jax(args.device)
     import jaxdetumble as jd
     from jaxdetumble import batch as _batch
     from jaxdetumble.host_transfer import to_host
@@ -198,9 +195,7 @@ def main(argv=None):
         f"{shared_step * 1e3:.3f} ms ({shared_step / W * 1e6:.3f} us a lane) against "
         f"{per_step[W] * 1e3:.3f} ms with a problem a lane",
         "",
-        "| part | lock-steps | ms a lock-step | us a lane | s | share of solve_batch |",
-        "| --- | --- | --- | --- | --- | --- |",
-        *("| " + " | ".join(str(c) for c in r) + " |" for r in rows),
+        *table(["part", "lock-steps", "ms a lock-step", "us a lane", "s", "share of solve_batch"], rows),
     ]
     emit("\n".join(lines), args.results)
 

@@ -29,7 +29,8 @@ import time
 
 import numpy as np
 
-from benchmarks._markdown import emit
+from benchmarks._jax_setup import start_jax
+from benchmarks._markdown import emit, table
 
 
 def _parse(argv):
@@ -43,12 +44,9 @@ def _parse(argv):
 
 def main(argv=None):
     args = _parse(argv)
-    import jax
+    jax = start_jax(args.device)
     import jax.numpy as jnp
 
-    jax.config.update("jax_enable_x64", True)
-    if args.device == "cpu":
-        jax.config.update("jax_platforms", "cpu")
     import jaxdetumble as jd
     from jaxdetumble import batch as _batch
 
@@ -158,9 +156,7 @@ def main(argv=None):
         "to_host's arrays checked unchanged after three later fetches",
         *([] if pinned is not None else [f"- no pinned_host memory on this backend ({why})"]),
         "",
-        "| way | first call s | s | GB/s |",
-        "| --- | --- | --- | --- |",
-        *("| " + " | ".join(r) + " |" for r in rows),
+        *table(["way", "first call s", "s", "GB/s"], rows),
     ]
     emit("\n".join(lines), args.results)
 

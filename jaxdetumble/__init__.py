@@ -30,8 +30,8 @@ from jaxdetumble.robot import paper_robot as paper_robot  # noqa: E402
 from jaxdetumble.robot import plan_arm_motion as plan_arm_motion  # noqa: E402
 from jaxdetumble.robot import plan_arm_motion_arrays as plan_arm_motion_arrays  # noqa: E402
 
-# The physics check (imports MuJoCo / MJX). Imported eagerly so that the name ``verify`` is the
-# function, not the submodule ``jaxdetumble.verify``.
+# The physics check (imports MuJoCo's bindings; MJX at its first use). Imported eagerly so that
+# the name ``verify`` is the function, not the submodule ``jaxdetumble.verify``.
 from jaxdetumble.verify import VerifyOptions as VerifyOptions  # noqa: E402
 from jaxdetumble.verify import VerifyReport as VerifyReport  # noqa: E402
 from jaxdetumble.verify import VerifyStatus as VerifyStatus  # noqa: E402

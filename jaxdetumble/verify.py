@@ -88,8 +88,14 @@ from jaxdetumble.robot.model import RobotModel, paper_robot
 from jaxdetumble.servo import Reference, command, interp_nodes, reference
 from jaxdetumble.status import describe_flags
 
-with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice when warp is absent
-    from mujoco import mjx
+
+
+@functools.cache
+def _mjx_module():
+    """``mujoco.mjx``, imported at first use (0.8 s, most of ``import jaxdetumble``'s own time)."""
+    with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a notice when warp is absent
+        from mujoco import mjx
+    return mjx
 
 
 class VerifyStatus(enum.IntFlag):
@@ -318,7 +324,7 @@ def _rollout_mjx(mx, lay: Layout, ref: Reference, n_int: int, options: VerifyOpt
     n_sub = options.steps_per_sample
     arm_q = jnp.array(lay.arm_qpos)
     total_mass = mx.body_subtreemass[0]
-    d0 = _mjx(mjx.make_data, mx).replace(qpos=ref.qpos0, qvel=ref.qvel0)
+    d0 = _mjx(_mjx_module().make_data, mx).replace(qpos=ref.qpos0, qvel=ref.qvel0)
     s_grid = jnp.arange(n_sub, dtype=ref.h.dtype) / n_sub
 
     def interval(carry, i):
@@ -329,7 +335,7 @@ def _rollout_mjx(mx, lay: Layout, ref: Reference, n_int: int, options: VerifyOpt
             d, peak = carry
             ctrl, q_ref = command(ref, i_ref, jnp.where(past, 1.0, s), kp, kv)
             q = d.qpos[arm_q]
-            d = _mjx(mjx.step, mx, d.replace(ctrl=ctrl))
+            d = _mjx(_mjx_module().step, mx, d.replace(ctrl=ctrl))
             rec = _measure(d, lay, q - q_ref, total_mass, jnp)
             keep = ~past | (s == 0)
             peak = jax.tree.map(lambda new, old: jnp.where(keep, new, old),
@@ -548,7 +554,7 @@ def prepare(plan, base: str = "held", *, scenario=None, robot: RobotModel | None
     h = _check_grid(motion.t_fine)
     model, _ = simulation_model(robot, grasp, mass, inertia, base, options.model,
                                 timestep=h / options.steps_per_sample)
-    return Prepared(motion, robot, model, mjx.put_model(model), layout(model, base), options,
+    return Prepared(motion, robot, model, _mjx_module().put_model(model), layout(model, base), options,
                     mass, inertia)
 
 
