@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import jaxdetumble as jd
+from jaxdetumble import host_transfer
 from benchmarks.queue_model import lock_steps, queue_replay
 from jaxdetumble.batch import BatchSolution, BatchSolver, Problems, queue_widths, solve_batch
 from jaxdetumble.rotations import rate_matrix, rate_matrix_inv
@@ -183,6 +184,26 @@ def test_chunks_are_pipelined(batch, singles, monkeypatch):
     np.testing.assert_array_equal(out[2][2].cost, out[1][2].cost[:4])
     assert not out[1][2].cost.flags.writeable  # a result, read-only as one chunk's is
     assert "pinned host memory" not in solver.compile_seconds  # the CPU: nothing to reserve
+
+
+def test_pinned_route_through_the_solver(batch, singles, monkeypatch):
+    """The accelerator's route, forced on the CPU (whose devices have pinned_host memory too):
+    the first launch reserves the blocks (timed into compile_seconds), a one-chunk range comes
+    back through pinned memory, and the rows are those of a solve alone."""
+    if "pinned_host" not in {m.kind for m in jax.devices()[0].addressable_memories()}:
+        pytest.skip("no pinned_host memory on this backend")
+    pinned, fetched = host_transfer._pinned, []
+    monkeypatch.setattr(host_transfer, "_pinned", lambda s, p: pinned(s, True if p is None else p))
+    monkeypatch.setattr(host_transfer, "_RESERVED", set())
+    to_host = host_transfer.to_host
+    monkeypatch.setattr(host_transfer, "to_host", lambda t, p=None: fetched.append(p) or to_host(t, p))
+    # test_queue_tail_compaction's program (the queue's Solutions are its outputs' first part)
+    solver = BatchSolver(nodes=N, schedule="queue", chunk_size=8, width=8, min_width=1)
+    bs = solve_batch(batch, nodes=N, solver=solver)
+    assert fetched == [None] and "pinned host memory" in solver.compile_seconds
+    assert len(host_transfer._RESERVED) == 1
+    _assert_same(bs, singles, "pinned")
+    assert not bs.cost.flags.writeable
 
 
 def test_queue_tail_compaction(batch, singles):

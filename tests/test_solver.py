@@ -46,9 +46,8 @@ def ipopt_free():
 
 def _variants(paper, time_weighted):
     rng = np.random.default_rng(7)
-    inertia = _random_rotation(rng) @ np.diag([12.0, 20.0, 27.0])
-    inertia = inertia @ _random_rotation(rng).T
-    inertia = 0.5 * (inertia + inertia.T)
+    for _ in range(2):  # two draws discarded, so the axes stay those the suite has always used
+        _random_rotation(rng)
     # A general SPD inertia: principal moments 12, 20, 27 in random axes.
     R = _random_rotation(rng)
     inertia = R @ np.diag([12.0, 20.0, 27.0]) @ R.T
