@@ -450,7 +450,8 @@ class BatchSolver:
                  schedule: str | None = None, chunk_size: int | None = None,
                  width: int | None = None, devices: Sequence[jax.Device] | None = None,
                  round_steps: int = 10, min_width: int | None = None,
-                 batch_size: int | None = None, host_tail: int | None = None):
+                 batch_size: int | None = None, host_tail: int | None = None,
+                 pinned_host: bool = True):
         get_attitude(attitude)  # ValueError naming an unknown attitude
         self.devices = list(devices) if devices is not None else jax.local_devices()
         on_cpu = self.devices[0].platform == "cpu"
@@ -467,6 +468,9 @@ class BatchSolver:
                 raise ValueError(f"{name}={v!r} must be a positive integer")
         if host_tail is not None and (not isinstance(host_tail, int) or host_tail < 0):
             raise ValueError(f"host_tail={host_tail!r} must be a non-negative integer")
+        if not isinstance(pinned_host, bool):
+            raise ValueError(f"pinned_host={pinned_host!r} must be True or False")
+        self.pinned_host = pinned_host
         self.method, self.nodes, self.attitude = method, nodes, attitude
         self.options = options or _solver.SolverOptions()
         self.schedule = schedule
@@ -594,7 +598,7 @@ class BatchSolver:
         # A chunk that is a whole range, collected with no other chunk running, comes back
         # through pinned host memory (host_transfer), reserved before the first chunk runs;
         # the others (concatenated, or fetched while the next chunk runs) through pageable.
-        whole = [c == a and d == b for a, b, c, d in jobs]
+        whole = [self.pinned_host and c == a and d == b for a, b, c, d in jobs]
         ahead = self._launch(problems, jobs[0], reserve=any(whole))
         for k, (a, b, c, d) in enumerate(jobs):
             current, ahead = ahead, self._launch(problems, jobs[k + 1]) if k + 1 < len(jobs) else None

@@ -189,7 +189,8 @@ def test_chunks_are_pipelined(batch, singles, monkeypatch):
 def test_pinned_route_through_the_solver(batch, singles, monkeypatch):
     """The accelerator's route, forced on the CPU (whose devices have pinned_host memory too):
     the first launch reserves the blocks (timed into compile_seconds), a one-chunk range comes
-    back through pinned memory, and the rows are those of a solve alone."""
+    back through pinned memory, and the rows are those of a solve alone; with
+    pinned_host=False nothing is reserved and the rows come through the pageable copy."""
     if "pinned_host" not in {m.kind for m in jax.devices()[0].addressable_memories()}:
         pytest.skip("no pinned_host memory on this backend")
     pinned, fetched = host_transfer._pinned, []
@@ -204,6 +205,14 @@ def test_pinned_route_through_the_solver(batch, singles, monkeypatch):
     assert len(host_transfer._RESERVED) == 1
     _assert_same(bs, singles, "pinned")
     assert not bs.cost.flags.writeable
+    # pinned_host=False: the same compiled program, every transfer pageable, nothing reserved
+    fetched.clear()
+    monkeypatch.setattr(host_transfer, "_RESERVED", set())
+    off = BatchSolver(nodes=N, schedule="queue", chunk_size=8, width=8, min_width=1, pinned_host=False)
+    _assert_same(solve_batch(batch, nodes=N, solver=off), singles, "pageable")
+    assert fetched == [False] and not host_transfer._RESERVED and not off.compile_seconds
+    with pytest.raises(ValueError, match="pinned_host='yes'"):
+        BatchSolver(nodes=N, pinned_host="yes")
 
 
 def test_queue_tail_compaction(batch, singles):
