@@ -168,11 +168,14 @@ class QuaternionAttitude:
         omega0, lo, hi = scenario.omega0, scenario.x_lower, scenario.x_upper
         if traced(omega0, lo, hi):
             return
-        omega0, lo, hi = np.asarray(omega0), np.asarray(lo)[9:], np.asarray(hi)[9:]
-        for i in np.flatnonzero((omega0 < lo) | (omega0 > hi)):
+        batched = np.ndim(omega0) > 1  # (B, 3) rows, the first bad one named
+        omega0, lo, hi = np.atleast_2d(omega0), np.atleast_2d(lo)[:, 9:], np.atleast_2d(hi)[:, 9:]
+        lo, hi = np.broadcast_to(lo, omega0.shape), np.broadcast_to(hi, omega0.shape)
+        for e, i in np.argwhere((omega0 < lo) | (omega0 > hi))[:1]:
             raise ValueError(
-                f"omega0[{i}]={float(omega0[i])!r} is outside [x_lower[{9 + i}], x_upper[{9 + i}]] = "
-                f"[{float(lo[i])!r}, {float(hi[i])!r}], which attitude='quaternion' applies to the "
+                (f"element {e}: " if batched else "")
+                + f"omega0[{i}]={float(omega0[e, i])!r} is outside [x_lower[{9 + i}], x_upper[{9 + i}]] = "
+                f"[{float(lo[e, i])!r}, {float(hi[e, i])!r}], which attitude='quaternion' applies to the "
                 "inertial angular velocity omega")
 
     def angular_velocity(self, x, model):

@@ -59,6 +59,7 @@ import math
 import os
 import sys
 import time
+import types
 from collections.abc import Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -76,8 +77,9 @@ from jaxdetumble import solver as _solver
 from jaxdetumble.attitude import get_attitude
 from jaxdetumble.dynamics import STATE_DIM
 from jaxdetumble.rotations import rate_entries
+from jaxdetumble.scenario import OPTIONAL_FIELDS, SCENARIO_FIELDS, validate_batch
 from jaxdetumble.solution import Solution
-from jaxdetumble.solve import check_solve_args, solution_from_state
+from jaxdetumble.solve import check_solve_args, solution_from_state, with_fallback
 from jaxdetumble.status import Status
 
 SCHEDULES = ("vmap", "map", "refill", "queue")
@@ -85,6 +87,7 @@ _COMPILED = {}  # (solver settings, program, argument shapes) -> compiled progra
 _AXIS = "batch"
 _RUNNING = int(Status.RUNNING)
 _MOTION_FIELDS = ("p0", "psi0", "v0", "omega0")
+FALLBACK_CHUNK = 64  # problems a device per chunk of the fallback's solves (few: the failures)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -206,6 +209,29 @@ class Problems:
             self._x0 = x0
         elif not batched:
             raise ValueError("initial_states (B, 12) is required with an unbatched scenario")
+        # Every element as a Scenario's construction checks it (an element with a non-finite
+        # entry is left to its own NON_FINITE status); the rows given as [p, psi, v, psidot].
+        fields = {f: getattr(leaves, f) for f in SCENARIO_FIELDS + OPTIONAL_FIELDS} if batched else {}
+        psidot0 = None
+        if self._x0 is not None:
+            if not batched:
+                fields = {f: np.broadcast_to(getattr(leaves, f), (self.size,) + np.shape(getattr(leaves, f)))
+                          for f in ("x_lower", "x_upper")}
+            fields.update(p0=self._x0[:, 0:3], psi0=self._x0[:, 3:6], v0=self._x0[:, 6:9], omega0=None)
+            psidot0 = self._x0[:, 9:12]
+        validate_batch(fields, psidot0)
+
+    def bounds_view(self) -> object:
+        """The fields :func:`jaxdetumble.solve.check_solve_args` reads (the boxes,
+        ``max_rotation_angle``, ``omega0``) of every element, with a leading batch axis."""
+        lv = self._leaves
+        if self.batched:
+            view = {f: getattr(lv, f) for f in ("x_lower", "x_upper", "u_lower", "u_upper")}
+        else:  # the boxes are common: one row
+            view = {f: np.asarray(getattr(lv, f))[None] for f in ("x_lower", "x_upper", "u_lower", "u_upper")}
+        omega0 = lv.omega0 if self._x0 is None else _motion_from_states(self._x0)["omega0"]
+        return types.SimpleNamespace(**view, omega0=np.atleast_2d(omega0),
+                                     max_rotation_angle=lv.max_rotation_angle)
 
     def element(self, i) -> object:
         """Element ``i`` as an unbatched scenario pytree (numpy leaves)."""
@@ -522,6 +548,8 @@ class BatchSolver:
         self.steps_executed = 0  # problem-steps computed in lock-step (incl. frozen / padding)
         self.host_steps = 0  # solver steps the host's CPU took (host_tail)
         self.host_problems = 0  # problems the host finished (host_tail)
+        self.fallback_problems = 0  # problems solved again by options.fallback
+        self._fallback = None  # the fallback's BatchSolver, built at its first use
         self._used = {}  # program label -> compiled, for memory_analysis
         self._settings = (method, nodes, self.options, attitude, schedule, self.width, round_steps,
                           self.min_width, tuple(self.devices), host_tail)
@@ -582,6 +610,36 @@ class BatchSolver:
     # -- solving ----------------------------------------------------------------------------
     def solve(self, problems: Problems, ranges: Sequence[tuple[int, int]],
               progress=None) -> Iterator[tuple[int, int, BatchSolution]]:
+        for a, b, sol in self._solve_ranges(problems, ranges, progress):
+            yield a, b, self._with_fallback(problems, a, sol)
+
+    def _with_fallback(self, problems: Problems, a: int, sol: BatchSolution) -> BatchSolution:
+        """``sol`` (rows a.. of ``problems``) with the rows that ended in FALLBACK_STATUSES solved
+        again with ``options.fallback_options`` (SolverOptions.fallback), ``stats.fallback`` set."""
+        second = self.options.fallback_options
+        codes = [int(c) for c in _solver.FALLBACK_STATUSES]
+        redo = np.flatnonzero(np.isin(np.asarray(sol.status), codes)) if second is not None else []
+        if len(redo) == 0:
+            return sol
+        if self._fallback is None:  # small fixed chunks: one compiled shape, whatever the count
+            self._fallback = BatchSolver(self.method, self.nodes, second, attitude=self.attitude,
+                                         chunk_size=FALLBACK_CHUNK * self.n_devices,
+                                         devices=self.devices, pinned_host=False)
+        fb, steps = self._fallback, self._fallback.steps_executed
+        (_, _, again), = fb.solve(Problems(problems.rows(a + redo)), [(0, len(redo))])
+        self.compile_seconds.update({f"fallback {k}": v for k, v in fb.compile_seconds.items()})
+        self.steps_executed += fb.steps_executed - steps
+        self.fallback_problems += len(redo)
+        again = with_fallback(again.solution)
+
+        def put(x, y):
+            x = np.array(x)
+            x[redo] = np.asarray(y)
+            return host_transfer.read_only(x)
+
+        return BatchSolution(jax.tree.map(put, sol.solution, again))
+
+    def _solve_ranges(self, problems, ranges, progress):
         for a, b in ranges:
             if not 0 <= a < b <= problems.size:
                 raise ValueError(f"range [{a}, {b}) is not inside the batch [0, {problems.size})")
@@ -817,14 +875,15 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
     problems = Problems(scenario, initial_states)
     if problems.size == 0:
         raise ValueError("the batch is empty (B = 0)")
-    check_solve_args(problems.element(0), method, nodes, attitude)
+    check_solve_args(problems.bounds_view(), method, nodes, attitude)  # every element
     if solver is None:
         solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                              chunk_size=chunk_size, width=width, devices=devices,
                              round_steps=round_steps, min_width=min_width,
                              batch_size=problems.size, host_tail=host_tail)
-    elif ((solver.method, solver.nodes, solver.options, solver.attitude)
-          != (method, nodes, options or _solver.SolverOptions(), attitude)):
+    elif ((solver.method, solver.nodes, solver.options, solver.options.fallback, solver.attitude)
+          != (method, nodes, options or _solver.SolverOptions(), (options or _solver.SolverOptions()).fallback,
+              attitude)):
         raise ValueError("solver= was built for another method, nodes, options or attitude")
     bar = progress_bar(problems.size, progress)
     try:

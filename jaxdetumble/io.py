@@ -30,6 +30,7 @@ def summary(solution) -> dict:
         "max_defect": float(st.max_defect),
         "max_bound_violation": float(st.max_bound_violation),
         "stationarity": float(st.stationarity),
+        "fallback": bool(st.fallback),
         # nodes with some component of each group on a bound (Solution.active_bound_counts)
         "active_bound_nodes": {k: int(v) for k, v in solution.active_bound_counts().items()},
     }

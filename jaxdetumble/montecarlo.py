@@ -54,7 +54,7 @@ from jaxdetumble.study_report import format_vec, write_report
 
 STUDY_VERSION = 1
 _STATS = ("gn_iterations", "outer_iterations", "max_defect", "max_bound_violation", "stationarity",
-          "penalty", "barrier")
+          "penalty", "barrier", "fallback")
 _TRAJECTORY = ("t", "states", "controls", "disturbance")
 
 

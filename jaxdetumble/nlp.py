@@ -18,9 +18,11 @@ Objective: ``w1 T + 0.5 * sum_k |r_k|^2``.
 from __future__ import annotations
 
 import dataclasses
+import numbers
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdetumble import quaternions
 from jaxdetumble.dynamics import PSIDOT, V, world_inertia
@@ -63,7 +65,7 @@ def _box(scenario, form=None):
 def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50, attitude: str = "euler") -> NLP:
     """Transcribe ``scenario`` with ``method`` on ``nodes`` uniform intervals, the attitude in
     the form named ``attitude`` (a ``method`` given as a Transcription brings its own form)."""
-    if not isinstance(nodes, int) or isinstance(nodes, bool) or nodes < 2:
+    if not isinstance(nodes, numbers.Integral) or isinstance(nodes, bool) or nodes < 2:
         raise ValueError(f"nodes={nodes!r} must be an integer >= 2 (the number of intervals)")
     tr = get_transcription(method, attitude) if isinstance(method, str) else method
     n_x = tr.state_dim
@@ -131,15 +133,19 @@ def _scaled_bounds(lo, hi, scale):
 
 
 def _check_final_condition(box_lo, box_hi):
-    """v(T) = 0 and psidot(T) = 0 must lie inside the velocity bounds (when values are concrete)."""
+    """v(T) = 0 and psidot(T) = 0 must lie inside the velocity bounds (when values are concrete;
+    ``(B, n)`` bounds: every element, the first bad one named)."""
     if traced(box_lo, box_hi):
         return
-    names = ["x_lower", "x_upper"]
+    batched = np.ndim(box_lo) > 1
+    lo, hi = np.atleast_2d(box_lo), np.atleast_2d(box_hi)
     for i in list(range(V.start, V.stop)) + list(range(PSIDOT.start, PSIDOT.stop)):
-        for name, val, bad in ((names[0], box_lo[i], box_lo[i] > 0), (names[1], box_hi[i], box_hi[i] < 0)):
-            if bool(bad):
+        for name, val, bad in (("x_lower", lo[:, i], lo[:, i] > 0), ("x_upper", hi[:, i], hi[:, i] < 0)):
+            if (idx := np.flatnonzero(bad)).size:
+                e = int(idx[0])
                 raise ValueError(
-                    f"{name}[{i}]={float(val)!r} excludes the final condition (velocity zero at T)"
+                    (f"element {e}: " if batched else "")
+                    + f"{name}[{i}]={float(val[e])!r} excludes the final condition (velocity zero at T)"
                 )
 
 

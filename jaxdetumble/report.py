@@ -10,8 +10,8 @@ import jax
 
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
-from jaxdetumble.solve import check_solve_args, _solve
-from jaxdetumble.solver import SolverOptions
+from jaxdetumble.solve import check_solve_args, _solve, with_fallback
+from jaxdetumble.solver import FALLBACK_STATUSES, SolverOptions
 from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.transcription import METHODS
@@ -29,15 +29,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude="euler"):
-    """Solve with compile time measured apart: returns (solution, compile_s, solve_s)."""
+    """Solve with compile time measured apart: returns (solution, compile_s, solve_s), the
+    SQP fallback's (SolverOptions.fallback) included where it ran."""
     options = options or SolverOptions()
     check_solve_args(scenario, method, nodes, attitude)
-    t0 = time.perf_counter()
-    compiled = _solve.lower(scenario, method, nodes, options, attitude).compile()
-    t1 = time.perf_counter()
-    solution = jax.block_until_ready(compiled(scenario))[0]
-    t2 = time.perf_counter()
-    return solution, t1 - t0, t2 - t1
+    t_compile = t_solve = 0.0
+    for opts in (options, options.fallback_options):
+        t0 = time.perf_counter()
+        compiled = _solve.lower(scenario, method, nodes, opts, attitude).compile()
+        t1 = time.perf_counter()
+        solution = jax.block_until_ready(compiled(scenario))[0]
+        t_compile, t_solve = t_compile + t1 - t0, t_solve + time.perf_counter() - t1
+        if opts is not options:
+            return with_fallback(solution), t_compile, t_solve
+        if options.fallback_options is None or int(solution.status) not in FALLBACK_STATUSES:
+            return solution, t_compile, t_solve
 
 
 def run(args) -> int:
@@ -53,8 +59,11 @@ def run(args) -> int:
     print(f"status   {s['message']}")
     print(f"cost     {s['cost']:.9g}    T {s['T']:.4f} s")
     print(f"peak base force {s['peak_base_force_N']:.4g} N   peak base torque {s['peak_base_torque_Nm']:.4g} N m")
-    steps, updates = ("SQP steps", "barrier updates") if options.algorithm == "sqp" else (
-        "Gauss-Newton steps", "multiplier updates")
+    sqp = options.algorithm == "sqp" or s["fallback"]
+    steps, updates = ("SQP steps", "barrier updates") if sqp else ("Gauss-Newton steps", "multiplier updates")
+    if s["fallback"]:
+        print("fallback: the augmented Lagrangian did not converge (MAX_ITERATIONS or STALLED); "
+              "solved again with the SQP (SolverOptions.fallback)")
     print(f"iterations {s['gn_iterations']} {steps}, {s['outer_iterations']} {updates};"
           f" max defect {s['max_defect']:.2e}, stationarity {s['stationarity']:.2e}")
     print(f"compile {t_compile:.2f} s   solve {t_solve * 1e3:.1f} ms")

@@ -65,9 +65,9 @@ def rate_entries(psi, xp=jnp):
     return (0.0, -sa, ca * cb), (0.0, ca, sa * cb), (1.0, 0.0, -sb)
 
 
-def rate_inv_entries(psi):
-    """N(psi)^-1 as nested tuples."""
-    sa, ca, sb, cb = _trig(psi)
+def rate_inv_entries(psi, xp=jnp):
+    """N(psi)^-1 as nested tuples (``xp=numpy``: numpy entries)."""
+    sa, ca, sb, cb = _trig(psi, xp)
     return (ca * sb / cb, sa * sb / cb, 1.0), (-sa, ca, 0.0), (ca / cb, sa / cb, 0.0)
 
 

@@ -19,6 +19,9 @@ Shapes: initial states are ``(n, 12)`` in the state order ``[p, psi, v, psidot]`
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import jax
 import jax.numpy as jnp
 
@@ -37,7 +40,19 @@ def _check_n(n):
         raise ValueError(f"n={n!r} must be a non-negative integer (the number of samples)")
 
 
+def _check_seed(seed):
+    if not isinstance(seed, numbers.Integral) or isinstance(seed, bool) or not -2**63 <= seed < 2**63:
+        raise ValueError(f"seed={seed!r} must be an integer that fits int64")
+
+
+def _check_radii(**radii):
+    for name, r in radii.items():
+        if not (isinstance(r, numbers.Real) and math.isfinite(r) and r >= 0):
+            raise ValueError(f"{name}={r!r} must be a finite radius >= 0")
+
+
 def _sample_keys(seed, stream, n):
+    _check_seed(seed)
     base = jax.random.fold_in(jax.random.key(seed), stream)
     return jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(n, dtype=jnp.uint32))
 
@@ -63,6 +78,7 @@ def sample_motion(n: int, seed: int = 0, v_max: float = V_MAX, omega_max: float 
     """``(v0, omega0)``, each ``(n, 3)``: uniform in the balls ``|v0| <= v_max`` (m/s) and
     ``|omega0| <= omega_max`` (rad/s, inertial frame)."""
     _check_n(n)
+    _check_radii(v_max=v_max, omega_max=omega_max)
     return _motion(_sample_keys(seed, _MOTION, n), jnp.float64(v_max), jnp.float64(omega_max))
 
 

@@ -66,7 +66,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxdetumble.rotations import rate_matrix_inv
+from jaxdetumble.rotations import rate_inv_entries, rate_matrix_inv
 
 _SHAPES = {
     "mass": (),
@@ -197,6 +197,8 @@ def traced(*trees) -> bool:
 def _as_float64(field, value):
     if traced(value):  # a traced conversion (e.g. a weakly typed tracer under grad)
         return value if value.dtype == jnp.float64 and not value.weak_type else value.astype(jnp.float64)
+    if np.asarray(value).dtype == np.bool_:  # True is not a mass of 1 kg
+        raise ValueError(f"{field}: a boolean is not a number, got {field}={value!r}")
     try:
         with jax.ensure_compile_time_eval():  # a concrete value stays concrete under jit
             return jnp.asarray(value, dtype=jnp.float64)
@@ -223,85 +225,134 @@ def _validate(s: Scenario) -> None:
 
 
 def _validate_concrete(s: Scenario) -> None:
-    for field, shape in _SHAPES.items():
-        value = getattr(s, field)
-        if value is None or traced(value):
-            continue
+    fields = {f: v for f in _SHAPES if (v := getattr(s, f)) is not None and not traced(v)}
+    for field, value in fields.items():
         a = np.asarray(value)
-        if a.shape != shape:
-            raise ValueError(f"{field} must have shape {shape}, got shape {a.shape}: {field}={_fmt(a)}")
+        if a.shape != _SHAPES[field]:
+            raise ValueError(f"{field} must have shape {_SHAPES[field]}, got shape {a.shape}: {field}={_fmt(a)}")
         if not np.all(np.isfinite(a)):
             raise ValueError(f"{field} must be finite, got {field}={_fmt(a)}")
+    _check_rows({f: np.asarray(v)[None] for f, v in fields.items()}, batched=False)
 
-    if (c := _concrete(s, "mass")) and not c[0] > 0:
-        raise ValueError(f"mass must be > 0, got mass={_fmt(c[0])}")
-    if c := _concrete(s, "inertia"):
-        _check_inertia(c[0])
-    if s.T is not None and (c := _concrete(s, "T")) and not c[0] > 0:
-        raise ValueError(f"T must be > 0 (or None for a free time), got T={_fmt(c[0])}")
-    if (c := _concrete(s, "T_bounds")) and not 0 < c[0][0] < c[0][1]:
-        raise ValueError(f"T_bounds must satisfy 0 < T_bounds[0] < T_bounds[1], got T_bounds={_fmt(c[0])}")
+
+def validate_batch(fields: dict, psidot0=None) -> None:
+    """The checks of a Scenario's construction on every element of a batch: ``fields`` maps
+    field names to numpy arrays with a leading batch axis (a field left out is not checked);
+    ``psidot0`` (B, 3), if given, replaces ``N(psi0)^-1 omega0`` (rows given as
+    ``[p, psi, v, psidot]``). ValueError naming the first bad element, the field and the value;
+    an element with a non-finite entry is not checked (it ends NON_FINITE on its own, as any
+    element that turns non-finite)."""
+    for field, a in fields.items():
+        if a is not None and np.shape(a)[1:] != _SHAPES[field]:
+            raise ValueError(f"{field} must have shape (B,) + {_SHAPES[field]}, got shape {np.shape(a)}")
+    _check_rows({f: np.asarray(a) for f, a in fields.items() if a is not None}, batched=True,
+                psidot0=psidot0)
+
+
+def _check_rows(a: dict, batched: bool, psidot0=None) -> None:
+    """The value checks of :func:`_validate_concrete`, vectorised over the leading axis of the
+    arrays in ``a`` (a dict of those fields that are concrete)."""
+    if not a:
+        return
+    B = next(iter(a.values())).shape[0]
+    rows = [v.reshape(B, -1) for v in a.values()] + ([] if psidot0 is None else [np.reshape(psidot0, (B, -1))])
+    checked = np.all(np.isfinite(np.concatenate(rows, axis=1)), axis=1)  # (B,)
+
+    def fail(bad, message):
+        """ValueError(message(i)) for the first checked element i where ``bad`` holds."""
+        if (idx := np.flatnonzero(np.broadcast_to(bad, (B,)) & checked)).size:
+            i = int(idx[0])
+            raise ValueError(("" if not batched else f"element {i}: ") + message(i))
+
+    has = lambda *fields: all(f in a for f in fields)  # noqa: E731
+    if has("mass"):
+        m = a["mass"]
+        fail(~(m > 0), lambda i: f"mass must be > 0, got mass={_fmt(m[i])}")
+    if has("inertia"):
+        _check_inertia(a["inertia"], fail)
+    if has("T"):
+        T = a["T"]
+        fail(~(T > 0), lambda i: f"T must be > 0 (or None for a free time), got T={_fmt(T[i])}")
+    if has("T_bounds"):
+        Tb = a["T_bounds"]
+        fail(~((0 < Tb[:, 0]) & (Tb[:, 0] < Tb[:, 1])),
+             lambda i: f"T_bounds must satisfy 0 < T_bounds[0] < T_bounds[1], got T_bounds={_fmt(Tb[i])}")
     for field in ("w1", "w2"):
-        if (c := _concrete(s, field)) and not c[0] >= 0:
-            raise ValueError(f"{field} must be >= 0, got {field}={_fmt(c[0])}")
-    if (c := _concrete(s, "w1", "w2")) and c[0] == 0 and c[1] == 0:
-        raise ValueError("w1 and w2 are both zero: the objective would be identically zero")
+        if has(field):
+            w = a[field]
+            fail(~(w >= 0), lambda i, w=w, field=field: f"{field} must be >= 0, got {field}={_fmt(w[i])}")
+    if has("w1", "w2"):
+        fail((a["w1"] == 0) & (a["w2"] == 0),
+             lambda i: "w1 and w2 are both zero: the objective would be identically zero")
 
     for lo_name, hi_name in (("x_lower", "x_upper"), ("u_lower", "u_upper")):
-        if c := _concrete(s, lo_name, hi_name):
-            lo, hi = c
-            if (bad := np.flatnonzero(lo > hi)).size:
-                i = bad[0]
-                raise ValueError(f"{lo_name}[{i}]={float(lo[i])!r} > {hi_name}[{i}]={float(hi[i])!r}")
+        if has(lo_name, hi_name):
+            lo, hi = a[lo_name], a[hi_name]
+            bad = lo > hi
+
+            def message(i, lo=lo, hi=hi, bad=bad, lo_name=lo_name, hi_name=hi_name):
+                j = int(np.flatnonzero(bad[i])[0])
+                return f"{lo_name}[{j}]={float(lo[i, j])!r} > {hi_name}[{j}]={float(hi[i, j])!r}"
+
+            fail(np.any(bad, axis=1), message)
     half_pi = 0.5 * math.pi
     for field in ("x_lower", "x_upper"):
-        if (c := _concrete(s, field)) and not abs(c[0][_BETA]) < half_pi:
-            raise ValueError(
-                f"{field}[{_BETA}]={float(c[0][_BETA])!r} reaches the Euler singularity: the beta bounds "
-                "must lie inside (-pi/2, pi/2)"
-            )
-    if (c := _concrete(s, "psi0")) and not abs(c[0][1]) < half_pi:
-        raise ValueError(f"psi0[1]={float(c[0][1])!r} is at or beyond the Euler singularity |beta| = pi/2")
-    if s.max_rotation_angle is not None and (c := _concrete(s, "max_rotation_angle")) \
-            and not 0 < c[0] < math.pi:
-        raise ValueError(
-            f"max_rotation_angle must lie in (0, pi) rad (or be None for no bound), got "
-            f"max_rotation_angle={_fmt(c[0])}")
+        if has(field):
+            x = a[field]
+            fail(~(np.abs(x[:, _BETA]) < half_pi), lambda i, x=x, field=field: (
+                f"{field}[{_BETA}]={float(x[i, _BETA])!r} reaches the Euler singularity: the beta bounds "
+                "must lie inside (-pi/2, pi/2)"))
+    if has("psi0"):
+        psi0 = a["psi0"]
+        fail(~(np.abs(psi0[:, 1]) < half_pi),
+             lambda i: f"psi0[1]={float(psi0[i, 1])!r} is at or beyond the Euler singularity |beta| = pi/2")
+    if has("max_rotation_angle"):
+        th = a["max_rotation_angle"]
+        fail(~((0 < th) & (th < math.pi)), lambda i: (
+            "max_rotation_angle must lie in (0, pi) rad (or be None for no bound), got "
+            f"max_rotation_angle={_fmt(th[i])}"))
 
-    if c := _concrete(s, "p0", "psi0", "v0", "x_lower", "x_upper"):
-        p0, psi0, v0, lo, hi = c
-        _check_in_bounds(np.concatenate([p0, psi0, v0]), ("p0", "psi0", "v0"), lo[:9], hi[:9], 0, "")
-        if (c := _concrete(s, "omega0")) is not None:
-            psidot0 = np.asarray(rate_matrix_inv(jnp.asarray(psi0)) @ jnp.asarray(c[0]))
-            note = f" (N(psi0)^-1 omega0, omega0={_fmt(c[0])})"
-            _check_in_bounds(psidot0, ("psidot0",), lo[9:], hi[9:], 9, note)
-
-
-def _check_inertia(inertia):
-    scale = np.max(np.abs(inertia))
-    if np.max(np.abs(inertia - inertia.T)) > _REL_TOL * scale:
-        raise ValueError(f"inertia must be symmetric (rel. tol {_REL_TOL}), got inertia={_fmt(inertia)}")
-    moments = np.linalg.eigvalsh(0.5 * (inertia + inertia.T))  # ascending
-    if not moments[0] > 0:
-        raise ValueError(
-            f"inertia must be positive definite, got principal moments {_fmt(moments)}: "
-            f"inertia={_fmt(inertia)}"
-        )
-    if moments[0] + moments[1] < moments[2] * (1.0 - _REL_TOL):
-        raise ValueError(
-            f"inertia principal moments {_fmt(moments)} violate the triangle inequality I1 + I2 >= I3 "
-            f"(no rigid body has them): inertia={_fmt(inertia)}"
-        )
+    if has("p0", "psi0", "v0", "x_lower", "x_upper"):
+        lo, hi = a["x_lower"], a["x_upper"]
+        _check_in_bounds(np.concatenate([a["p0"], a["psi0"], a["v0"]], axis=1), ("p0", "psi0", "v0"),
+                         lo[:, :9], hi[:, :9], 0, lambda i: "", fail)
+        if psidot0 is not None:
+            _check_in_bounds(np.asarray(psidot0), ("psidot0",), lo[:, 9:], hi[:, 9:], 9, lambda i: "", fail)
+        elif has("omega0"):
+            omega0 = a["omega0"]
+            Ninv = rate_inv_entries(a["psi0"].T, xp=np)
+            psidot = np.stack([sum(Ninv[r][c] * omega0[:, c] for c in range(3)) for r in range(3)], axis=1)
+            note = lambda i: f" (N(psi0)^-1 omega0, omega0={_fmt(omega0[i])})"  # noqa: E731
+            _check_in_bounds(psidot, ("psidot0",), lo[:, 9:], hi[:, 9:], 9, note, fail)
 
 
-def _check_in_bounds(values, names, lo, hi, offset, note):
-    for j in np.flatnonzero((values < lo) | (values > hi)):
-        name = names[j // 3]
+def _check_inertia(inertia, fail):
+    """Symmetric, positive definite, the triangle inequality; ``inertia`` (B, 3, 3)."""
+    scale = np.max(np.abs(inertia), axis=(1, 2))
+    fail(np.max(np.abs(inertia - np.swapaxes(inertia, 1, 2)), axis=(1, 2)) > _REL_TOL * scale,
+         lambda i: f"inertia must be symmetric (rel. tol {_REL_TOL}), got inertia={_fmt(inertia[i])}")
+    sym = 0.5 * (inertia + np.swapaxes(inertia, 1, 2))
+    ok = np.all(np.isfinite(sym), axis=(1, 2))
+    moments = np.linalg.eigvalsh(np.where(ok[:, None, None], sym, np.eye(3)))  # ascending
+    fail(~(moments[:, 0] > 0), lambda i: (
+        f"inertia must be positive definite, got principal moments {_fmt(moments[i])}: "
+        f"inertia={_fmt(inertia[i])}"))
+    fail(moments[:, 0] + moments[:, 1] < moments[:, 2] * (1.0 - _REL_TOL), lambda i: (
+        f"inertia principal moments {_fmt(moments[i])} violate the triangle inequality I1 + I2 >= I3 "
+        f"(no rigid body has them): inertia={_fmt(inertia[i])}"))
+
+
+def _check_in_bounds(values, names, lo, hi, offset, note, fail):
+    """``values`` (B, n) inside ``[lo, hi]`` (B, n): the state entries from ``offset`` on."""
+    bad = (values < lo) | (values > hi)
+
+    def message(i):
+        j = int(np.flatnonzero(bad[i])[0])
         k = offset + j
-        raise ValueError(
-            f"{name}[{j % 3}]={float(values[j])!r}{note} outside bounds [x_lower[{k}], x_upper[{k}]] = "
-            f"[{float(lo[j])!r}, {float(hi[j])!r}]"
-        )
+        return (f"{names[j // 3]}[{j % 3}]={float(values[i, j])!r}{note(i)} outside bounds "
+                f"[x_lower[{k}], x_upper[{k}]] = [{float(lo[i, j])!r}, {float(hi[i, j])!r}]")
+
+    fail(np.any(bad, axis=1), message)
 
 
 # ---------------------------------------------------------------------------------------------

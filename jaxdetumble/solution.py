@@ -24,6 +24,9 @@ class SolveStats:
     stationarity: jax.Array  # KKT error (Lagrangian gradient and complementarity)
     penalty: jax.Array  # final augmented-Lagrangian penalty rho
     barrier: jax.Array  # final barrier parameter
+    # True where SolverOptions.fallback solved it again (the augmented Lagrangian ended
+    # MAX_ITERATIONS or STALLED): every other field is then the fallback solve's
+    fallback: jax.Array
 
 
 BOUND_GROUPS = ("position", "attitude", "velocity", "rate", "force", "torque")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -14,23 +15,24 @@ from jaxdetumble import nlp as _nlp
 from jaxdetumble.dynamics import disturbance
 from jaxdetumble.scenario import traced
 from jaxdetumble.solution import Solution, SolveStats
-from jaxdetumble.solver import SolverOptions, run
+from jaxdetumble.solver import FALLBACK_STATUSES, SolverOptions, run
 from jaxdetumble.status import Status
 from jaxdetumble.transcription import get_transcription
 
 
 def check_solve_args(scenario, method, nodes, attitude="euler"):
     """ValueError for an unknown method or attitude, a bad node count, bounds excluding
-    v(T) = 0, or a scenario the attitude form cannot represent."""
+    v(T) = 0, or a scenario the attitude form cannot represent (a batched scenario's fields
+    with a leading axis: every element, see ``batch.Problems.bounds_view``)."""
     tr = get_transcription(method, attitude)  # ValueError for an unknown method or attitude
-    if not isinstance(nodes, int) or isinstance(nodes, bool) or nodes < 2:
+    if not isinstance(nodes, numbers.Integral) or isinstance(nodes, bool) or nodes < 2:
         raise ValueError(f"nodes={nodes!r} must be an integer >= 2 (the number of intervals)")
     if not hasattr(scenario, "x_lower"):
         raise ValueError(f"scenario={scenario!r} is not a Scenario (see jaxdetumble.load_scenario)")
     bounds = (scenario.x_lower, scenario.u_lower, scenario.x_upper, scenario.u_upper)
     if not traced(bounds):  # numpy: cheap, and concrete bounds are checked under jit too
         lo_x, lo_u, hi_x, hi_u = (np.asarray(b) for b in bounds)
-        _nlp._check_final_condition(np.concatenate([lo_x, lo_u]), np.concatenate([hi_x, hi_u]))
+        _nlp._check_final_condition(np.concatenate([lo_x, lo_u], axis=-1), np.concatenate([hi_x, hi_u], axis=-1))
     tr.form.check(scenario)
 
 
@@ -48,10 +50,21 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     (:mod:`jaxdetumble.implicit`); NaN derivatives when the solve did not converge.
     """
     check_solve_args(scenario, method, nodes, attitude)
+    nodes = int(nodes)
     options = options or SolverOptions()
     if not traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
-        return _solve(scenario, method, nodes, options, attitude)[0]
+        sol = _solve(scenario, method, nodes, options, attitude)[0]
+        second = options.fallback_options
+        if second is not None and not traced(sol.status) and int(sol.status) in FALLBACK_STATUSES:
+            sol = with_fallback(_solve(scenario, method, nodes, second, attitude)[0])
+        return sol
     return _solve_differentiable(scenario, method, nodes, options, attitude)
+
+
+def with_fallback(sol: Solution) -> Solution:
+    """``sol`` (a fallback solve's result) with ``stats.fallback`` set."""
+    flag = jnp.ones(jnp.shape(sol.stats.fallback), bool)
+    return dataclasses.replace(sol, stats=dataclasses.replace(sol.stats, fallback=flag))
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3, 4))
@@ -122,7 +135,7 @@ def solution_from_state(problem, scenario, state) -> Solution:
     stats = SolveStats(
         gn_iterations=state.steps, outer_iterations=state.outer, max_defect=state.max_defect,
         max_bound_violation=jnp.maximum(bound_violation, 0.0), stationarity=state.kkt_error,
-        penalty=state.rho, barrier=state.beta)
+        penalty=state.rho, barrier=state.beta, fallback=jnp.zeros((), bool))
     model = live.model
     return Solution(
         t=jnp.linspace(0.0, 1.0, problem.nodes + 1) * T, T=T,

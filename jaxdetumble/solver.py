@@ -6,8 +6,10 @@ with ``l == u`` and are simply held fixed).
 
 - Outer loop (ALGENCAN / LANCELOT schedule): the augmented Lagrangian
   ``Phi(z) = f + lam^T c + rho/2 |c|^2`` is minimised over the box; only once that inner problem
-  meets its tolerance are the multipliers updated (``lam += rho c``), the penalty raised (x10)
-  when the defects did not shrink by ``feasibility_decrease``, and the tolerance tightened.
+  meets its tolerance are the multipliers updated (``lam += rho c``), the penalty raised (x10,
+  x100 after ``infeasible_after`` updates that did not halve them) when the defects did not
+  shrink by ``feasibility_decrease``, and the tolerance tightened; INFEASIBLE once they stall at
+  ``rho_max``.
 - Box bounds: a primal-dual log barrier ``-beta sum log(z - l) + log(u - z)`` (as in IPOPT),
   which keeps every iterate strictly inside the box and the normal matrix banded (the barrier
   adds the diagonal ``Sigma = z_l / (z - l) + z_u / (u - z)``). ``beta`` falls with the inner
@@ -44,6 +46,7 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import numbers
 from typing import NamedTuple
 
 import jax
@@ -58,6 +61,10 @@ from jaxdetumble.status import Status
 
 HESSIANS = ("gauss-newton", "exact", "auto")
 ALGORITHMS = ("augmented-lagrangian", "sqp")
+FALLBACKS = (None, "sqp")
+# The statuses that SolverOptions.fallback solves again (INFEASIBLE and NON_FINITE stand: the
+# SQP would report them too, after up to max_iterations more steps).
+FALLBACK_STATUSES = (Status.MAX_ITERATIONS, Status.STALLED)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -73,6 +80,15 @@ class SolverOptions:
     # default Monte-Carlo distribution 12.5 steps a problem against 25.5 and 10000/10000
     # converged against 9993 (10,000 samples, benchmarks/RESULTS.md session 17).
     algorithm: str = "augmented-lagrangian"
+    # The augmented Lagrangian's second opinion: where it ends MAX_ITERATIONS or STALLED, the
+    # problem is solved again from the initial guess with this algorithm ("sqp"; None: not at
+    # all) and its result, marked ``stats.fallback``, is returned (jaxdetumble.solve with a
+    # concrete scenario, every batch schedule; not under jit, vmap or a derivative). On random
+    # scenarios the augmented Lagrangian stalls where active position bounds make the Gauss-
+    # Newton model poor, and the SQP converges (README, "The SQP fallback"). A host-side
+    # choice, not part of any compiled program: left out of equality and hashing, so options
+    # that differ only in it share their compiled solves.
+    fallback: str | None = dataclasses.field(default="sqp", compare=False)
     constraint_tol: float = 1e-10  # max |defect|, SI units (the cost then agrees to ~1e-10)
     # KKT error, scaled / normalised units; None: 1e-7 for the augmented Lagrangian, 1e-9 for
     # the SQP, which at 1e-7 can stop with a weakly determined direction (the paper scenario's
@@ -116,7 +132,9 @@ class SolverOptions:
     line_search_steps: int = 4
     mu_max: float = 1e12
     multiplier_max: float = 1e12
-    infeasible_after: int = 4  # multiplier updates without progress before "infeasible"
+    # multiplier updates without progress (max |c| not halved) after which the penalty grows by
+    # rho_growth^2 an update; INFEASIBLE once the defects stall at rho_max
+    infeasible_after: int = 4
     interior_push: float = 1e-2  # initial distance from the bounds (scaled units)
     # algorithm="sqp": the KKT system's regularisation (J^T J's weight; the exact KKT step as it
     # grows) and the barrier problem's tolerance, this times beta, before beta falls.
@@ -150,14 +168,27 @@ class SolverOptions:
         if not (isinstance(self.line_search_steps, int) and not isinstance(self.line_search_steps, bool)
                 and self.line_search_steps >= 1):
             raise ValueError(f"line_search_steps={self.line_search_steps!r} must be a positive integer")
-        if self.max_iterations is not None and not self.max_iterations > 0:
-            raise ValueError(f"max_iterations={self.max_iterations!r} must be positive (or None)")
+        if self.fallback not in FALLBACKS:
+            raise ValueError(f"fallback={self.fallback!r} must be one of {FALLBACKS}")
+        if self.max_iterations is not None and not (
+                isinstance(self.max_iterations, numbers.Integral) and not isinstance(self.max_iterations, bool)
+                and self.max_iterations > 0):
+            raise ValueError(f"max_iterations={self.max_iterations!r} must be a positive integer (or None)")
         if self.stationarity_tol is not None and not self.stationarity_tol > 0:
             raise ValueError(f"stationarity_tol={self.stationarity_tol!r} must be positive (or None)")
         for name in ("exact_after", "constraint_tol", "rho0", "mu0",
                      "beta0", "beta_min", "sqp_rho", "sqp_barrier_tol_factor"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}={getattr(self, name)!r} must be positive")
+        if not self.beta_min <= self.beta0:
+            raise ValueError(f"beta_min={self.beta_min!r} must be <= beta0={self.beta0!r}")
+
+    @property
+    def fallback_options(self) -> SolverOptions | None:
+        """The options of the fallback solve (``fallback``), or None where there is none."""
+        if self.fallback is None or self.algorithm == self.fallback:
+            return None
+        return dataclasses.replace(self, algorithm=self.fallback)
 
     @property
     def kernel(self) -> banded_kernel.KernelOptions:
@@ -462,11 +493,16 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         kkt_b <= jnp.maximum(opts.inner_tol_factor * s.beta, stat_tol))
     lam = jnp.where(do_outer, jnp.clip(s.lam + s.rho * d.c, -opts.multiplier_max, opts.multiplier_max), s.lam)
     slow = (cmax > opts.feasibility_decrease * s.c_prev) & (cmax > opts.constraint_tol)
-    # Locally infeasible: the defects stopped shrinking over several penalty increases.
+    # Defects that stop shrinking over several penalty increases mean either a locally
+    # infeasible problem or a penalty still too weak for the objective's curvature (a target
+    # nearly at rest: the scaled objective's curvature grows as (box / control)^2), which no
+    # test of c alone tells apart; so the penalty then grows faster (rho_growth^2 an update) and
+    # INFEASIBLE waits for the defects to stall at rho_max.
     stuck = (cmax > 0.5 * s.c_prev) & (cmax > opts.constraint_tol)
     n_stuck = jnp.where(do_outer, jnp.where(stuck, s.n_stuck + 1, 0), s.n_stuck)
-    infeasible = do_outer & slow & ((s.rho >= opts.rho_max) | (n_stuck >= opts.infeasible_after))
-    rho = jnp.where(do_outer & slow, jnp.minimum(s.rho * opts.rho_growth, opts.rho_max), s.rho)
+    infeasible = do_outer & slow & (s.rho >= opts.rho_max)
+    growth = jnp.where(n_stuck >= opts.infeasible_after, opts.rho_growth**2, opts.rho_growth)
+    rho = jnp.where(do_outer & slow, jnp.minimum(s.rho * growth, opts.rho_max), s.rho)
     beta = jnp.where(do_outer, jnp.maximum(opts.beta_min, jnp.minimum(0.2 * s.beta, s.beta**1.5)), s.beta)
     c_prev = jnp.where(do_outer, cmax, s.c_prev)
 
@@ -511,11 +547,16 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     # The first trial length first; the shorter ones only where it fails (most steps pass at
     # once). Under vmap the cond is a select and every lane evaluates them all, as before:
     # the accepted length is the first that passes either way.
-    first = passes(trial(alphas[0]), alphas[0])
+    m_first = trial(alphas[0])
+    first = passes(m_first, alphas[0])
     rest = lax.cond(first, lambda: jnp.zeros(alphas.shape[0] - 1, bool),
                     lambda: passes(jax.vmap(trial)(alphas[1:]), alphas[1:]))
     armijo = jnp.concatenate([first[None], rest])
-    accept = ok & (slope < 0) & jnp.any(armijo)
+    # A flat step (slope and merit change at rounding level, e.g. a target at rest: the primal
+    # point already optimal, only the bound multipliers to update) is taken, not rejected.
+    level = 1e-14 * (1.0 + jnp.abs(merit))
+    flat = (jnp.abs(slope) * alphas[0] <= level) & (m_first <= merit + level)
+    accept = ok & (((slope < 0) & jnp.any(armijo)) | flat)
     j = jnp.argmax(armijo)
     alpha = alphas[j]
     Zt, zTt = s.Z.z + alpha * dZ, s.T.z + alpha * dT

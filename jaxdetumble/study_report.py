@@ -66,6 +66,12 @@ def write_report(result: StudyResult) -> dict:
         + (f"; verification {result.verify_seconds:.1f} s" if result.verify_seconds else ""),
         f"- **converged: {int(conv.sum())} / {result.n} = {100 * result.success_rate:.2f} %**",
     ]
+    if "fallback" in t and np.any(t["fallback"]):  # SolverOptions.fallback
+        fb = np.asarray(t["fallback"], bool)
+        idx = [int(i) for i in np.asarray(t["index"])[fb]]
+        lines.append(f"- solved again by the SQP fallback (the augmented Lagrangian ended "
+                     f"MAX_ITERATIONS or STALLED): {len(idx)}, of which {int(np.sum(fb & conv))} "
+                     f"converged -- samples {idx[:50]}{' ...' if len(idx) > 50 else ''}")
     if result.verify_note:
         lines.append(f"- verification: **unavailable** -- {result.verify_note}")
     lines += ["", "## Status", ""]

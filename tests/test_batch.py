@@ -17,7 +17,8 @@ import pytest
 import jaxdetumble as jd
 from jaxdetumble import host_transfer
 from benchmarks.queue_model import lock_steps, queue_replay
-from jaxdetumble.batch import BatchSolution, BatchSolver, Problems, queue_widths, solve_batch
+from jaxdetumble.batch import (FALLBACK_CHUNK, BatchSolution, BatchSolver, Problems, queue_widths,
+                               solve_batch)
 from jaxdetumble.rotations import rate_matrix, rate_matrix_inv
 from jaxdetumble.sampling import (OMEGA_MAX, V_MAX, sample_initial_states, sample_motion,
                                   sample_scenarios)
@@ -126,6 +127,12 @@ def test_uncertain_targets_are_rigid_bodies(scenario):
         Scenario(**{f: getattr(_element(b, i), f) for f in SCENARIO_FIELDS}, name="x")
     with pytest.raises(ValueError, match="mass_spread"):
         sample_scenarios(scenario, 2, mass_spread=1.5)
+    for kw, match in [(dict(seed=2**64 - 1), "seed=18446744073709551615"), (dict(seed=1.5), "seed=1.5"),
+                      (dict(v_max=-1.0), "v_max=-1.0"), (dict(omega_max=np.nan), "omega_max=nan")]:
+        with pytest.raises(ValueError, match=match):
+            sample_initial_states(scenario, 2, **kw)
+    np.testing.assert_array_equal(sample_initial_states(scenario, 2, seed=np.int64(3)),
+                                  sample_initial_states(scenario, 2, seed=3))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -335,9 +342,59 @@ def test_bad_inputs_raise(scenario, batch):
     with pytest.raises(ValueError, match="batch_size=0"):
         BatchSolver(nodes=N, batch_size=0)
     with pytest.raises(ValueError, match="nodes"):
-        solve_batch(scenario, np.zeros((2, 12)), nodes=1)
+        solve_batch(scenario, np.asarray(sample_initial_states(scenario, 2)), nodes=1)
     with pytest.raises(ValueError, match="leading batch size"):
         Problems(_mixed(batch))
+
+
+def _with_field(batch, field, i, value):
+    """``batch`` with element ``i`` of ``field`` replaced (no validation: a raw pytree)."""
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(batch)
+    return jax.tree_util.tree_unflatten(treedef, [
+        leaf.at[i].set(value) if p[0].name == field else leaf for p, leaf in leaves])
+
+
+def test_every_element_is_validated(scenario, batch):
+    """Every element of a batched scenario and every initial-state row is checked as a
+    Scenario's construction checks it (ValueError naming the element, before any compile);
+    a non-finite element is left to its own NON_FINITE status (test_nan_element_...)."""
+    for field, i, value, match in [
+            ("mass", 2, -1.0, r"element 2: mass must be > 0"),
+            ("x_lower", 3, scenario.x_lower.at[6].set(0.5), r"element 3: x_lower\[6\]=0.5 > x_upper"),
+            ("inertia", 1, jnp.diag(jnp.array([1.0, 1.0, 3.0])), r"element 1: inertia principal moments"),
+            ("u_upper", 5, -20.0 * jnp.ones(6), r"element 5: u_lower\[0\]=-10.0 > u_upper")]:
+        with pytest.raises(ValueError, match=match):
+            solve_batch(_with_field(batch, field, i, value), nodes=N)
+    with pytest.raises(ValueError, match=r"element 3: x_lower\[6\]=0.05 excludes the final condition"):
+        solve_batch(_with_field(_with_field(batch, "x_lower", 3, scenario.x_lower.at[6].set(0.05)),
+                                "v0", 3, jnp.array([0.1, 0.0, 0.0])), nodes=N)
+    x0 = np.array(sample_initial_states(scenario, 4, seed=0))
+    for j, value, match in [(6, 0.3, r"element 3: v0\[0\]=0.3 outside"),
+                            (9, 0.5, r"element 3: psidot0\[0\]=0.5 outside"),
+                            (4, np.pi / 2, r"element 3: psi0\[1\].*singularity")]:
+        bad = x0.copy()
+        bad[3, j] = value
+        with pytest.raises(ValueError, match=match):
+            solve_batch(scenario, bad, nodes=N)
+
+
+def test_fallback_in_a_batch(scenario, batch, singles):
+    """The row on which the augmented Lagrangian stalls is solved again by the SQP (one small
+    fallback chunk), to IPOPT's optimum; the other rows are untouched."""
+    from benchmarks.ipopt_reference import IpoptReference
+    from test_sqp import stalling_case
+
+    hard = stalling_case(scenario)
+    both = jax.tree.map(lambda a, b: jnp.stack([a[0], b]), batch, hard)
+    solver = BatchSolver(nodes=N)
+    bs = solve_batch(both, nodes=N, solver=solver)
+    np.testing.assert_array_equal(bs.stats.fallback, [False, True])
+    assert bs.n_converged == 2 and solver.fallback_problems == 1
+    assert solver._fallback.chunk_size == FALLBACK_CHUNK * solver.n_devices  # one small shape
+    ref = IpoptReference(nodes=N).solve(hard)
+    assert abs(float(bs.cost[1]) - ref.cost) <= 1e-8 * ref.cost, (float(bs.cost[1]), ref.cost)
+    np.testing.assert_array_equal(bs.states[0], np.asarray(singles[0].states))
+    assert not bs.stats.fallback.flags.writeable
 
 
 def test_default_chunk_fits_the_batch():

@@ -112,6 +112,7 @@ BAD = [
     ({"max_rotation_angle": -0.5}, r"max_rotation_angle=-0\.5"),
     ({"max_rotation_angle": np.nan}, r"max_rotation_angle must be finite"),
     ({"max_rotation_angle": [1.0, 2.0]}, r"max_rotation_angle must have shape \(\)"),
+    ({"mass": True}, r"mass: a boolean is not a number"),
 ]
 
 

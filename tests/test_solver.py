@@ -212,10 +212,11 @@ def test_auto_hessian_switches_where_gauss_newton_stalls(solved):
     default) stalls on it, and "auto" leaves the well-conditioned paper solve alone."""
     sc, sol, _ = solved["degenerate"]
     assert bool(sol.converged) and int(sol.stats.gn_iterations) <= 60
-    # The default options (the program the paper solves compiled; 500 steps for a fixed T):
-    # Gauss-Newton still stalls at the iteration limit.
-    gn = jd.solve(sc, nodes=N)
-    assert gn.status_enum == jd.Status.MAX_ITERATIONS
+    # The default options without their SQP fallback (the program the paper solves compiled:
+    # the fallback is not part of it; 500 steps for a fixed T): Gauss-Newton still stalls at
+    # the iteration limit (tests/test_sqp.py: where the fallback solves such a problem).
+    gn = jd.solve(sc, nodes=N, options=jd.SolverOptions(fallback=None))
+    assert gn.status_enum == jd.Status.MAX_ITERATIONS and not bool(gn.stats.fallback)
     assert float(gn.stats.stationarity) > 100 * jd.SolverOptions().kkt_tol
     paper, gn_paper = solved["paper"][0], solved["paper"][1]
     auto = jd.solve(paper, nodes=N, options=AUTO)

@@ -66,8 +66,8 @@ def test_converges_where_gauss_newton_is_linear(solved, variants):
     steps); the SQP with the exact Hessian of the Lagrangian takes about IPOPT's iteration
     count."""
     _, sol, ref = solved["degenerate"]
-    gn = jd.solve(variants["degenerate"], nodes=N)
-    assert bool(sol.converged)
+    gn = jd.solve(variants["degenerate"], nodes=N, options=jd.SolverOptions(fallback=None))
+    assert gn.status_enum == jd.Status.MAX_ITERATIONS and bool(sol.converged)
     assert int(sol.stats.gn_iterations) <= 2 * max(ref.iterations, 10)
     assert int(gn.stats.gn_iterations) > 5 * int(sol.stats.gn_iterations)
 
@@ -139,6 +139,58 @@ def test_gradient_of_the_optimum_matches_finite_differences(variants):
     np.testing.assert_allclose(float(jax.grad(cost)(sc.v0[0])), fd, rtol=1e-6)
 
 
+def stalling_case(paper):
+    """A random scenario (the API audit of session 23, rounded) on which the augmented
+    Lagrangian runs to its 500 steps at N = 10 to 20 (tight position box, fast 3-axis tumble)
+    while the SQP and IPOPT converge in about 30 / 20 iterations."""
+    r = np.array
+    return paper.replace(
+        mass=170.5433, inertia=r([[1.1559, 0.1186, 0.2652], [0.1186, 1.8125, 0.384], [0.2652, 0.384, 1.1719]]),
+        psi0=r([-0.5585, -0.3612, 0.1858]), v0=r([-0.0276, -0.0915, 0.0014]),
+        omega0=r([-0.0985, -0.031, -0.0397]), T=14.0259,
+        x_lower=r([0.8852, -0.6148, -0.6148, -1.8252, -1.45, -1.0808] + [-0.3] * 3 + [-0.5345] * 3),
+        x_upper=r([2.1148, 0.6148, 0.6148, 0.7081, 0.9054, 1.4524] + [0.3] * 3 + [0.5345] * 3),
+        u_lower=-r([14.7359] * 3 + [15.7719] * 3), u_upper=r([14.7359] * 3 + [15.7719] * 3))
+
+
+def test_fallback_solves_where_the_augmented_lagrangian_stalls(variants):
+    """The default options: the augmented Lagrangian ends MAX_ITERATIONS, the SQP solves the
+    problem again (stats.fallback) to IPOPT's optimum; SQP's own options have no fallback."""
+    sc = stalling_case(variants["paper"])
+    sol = jd.solve(sc, nodes=N)
+    assert bool(sol.stats.fallback) and bool(sol.converged), sol.message
+    ref = IpoptReference(nodes=N).solve(sc)
+    assert ref.success and abs(float(sol.cost) - ref.cost) <= 1e-8 * ref.cost, (float(sol.cost), ref.cost)
+    # the same plan but for a weakly determined direction (2.5e-5 apart; as the paper's yaw)
+    assert np.max(np.abs(np.asarray(sol.states) - ref.states)) <= 1e-4
+    assert jd.SolverOptions().fallback_options == SQP and SQP.fallback_options is None
+    assert jd.SolverOptions(fallback=None).fallback_options is None
+    # a host-side choice: options differing only in it share their compiled programs
+    assert jd.SolverOptions(fallback=None) == jd.SolverOptions()
+    assert hash(jd.SolverOptions(fallback=None)) == hash(jd.SolverOptions())
+    assert not bool(jd.solve(variants["paper"], nodes=N).stats.fallback)
+
+
+@pytest.mark.parametrize("v0, omega0", [(1e-4, 0.0), (0.0, 1e-4), (0.0, 0.0)])
+def test_targets_nearly_or_exactly_at_rest(variants, v0, omega0):
+    """Nearly at rest the scaled objective's curvature is (box / control)^2 ~ 1e8 and the
+    augmented Lagrangian's penalty must grow past 1e10 (it once reported these INFEASIBLE);
+    exactly at rest the initial guess is optimal and its flat step is taken (once STALLED).
+    Both converge on their own (no fallback) to IPOPT's cost (relative 1e-4: the defect
+    tolerance is 1e-10 SI against a motion of 1e-4)."""
+    paper = variants["paper"]
+    sc = paper.replace(v0=np.array([v0, 0.0, 0.0]), omega0=np.array([0.0, 0.0, omega0]))
+    sol = jd.solve(sc, nodes=N)
+    assert bool(sol.converged) and not bool(sol.stats.fallback), sol.message
+    ref = IpoptReference(nodes=N).solve(sc)
+    assert abs(float(sol.cost) - ref.cost) <= 1e-4 * ref.cost + 1e-15, (float(sol.cost), ref.cost)
+    # no plan beats the momentum bound of the README, (|P0|^2 + |L0|^2) / T (w1 = 0, w2 = 1)
+    assert float(sc.w1) == 0.0 and np.all(np.asarray(sc.psi0) == 0.0)
+    P0 = float(sc.mass) * np.asarray(sc.v0)
+    L0 = np.cross(np.asarray(sc.p0), P0) + np.asarray(sc.inertia) @ np.asarray(sc.omega0)
+    assert float(sol.cost) >= float(sc.w2) * (P0 @ P0 + L0 @ L0) / float(sc.T) * (1 - 1e-4)
+
+
 def test_infeasible_problem_is_reported(variants):
     """10 kg m/s of momentum cannot be removed with 0.01 N in 10 s."""
     paper = variants["paper"]
@@ -152,7 +204,8 @@ def test_infeasible_problem_is_reported(variants):
                                           ("sqp_barrier_tol_factor", -1.0), ("sqp_written_out", 1),
                                           ("sqp_curvature_float32", "yes"),
                                           ("stationarity_tol", 0.0), ("line_search_steps", 0),
-                                          ("line_search_steps", 2.5)])
+                                          ("line_search_steps", 2.5), ("fallback", "ipopt"),
+                                          ("max_iterations", 2.5), ("beta_min", 1e-2)])
 def test_bad_options_raise(field, value):
     with pytest.raises(ValueError, match=field):
         jd.SolverOptions(**{field: value})
@@ -206,3 +259,23 @@ def test_solve_command_with_the_sqp(solved, tmp_path, capsys):
     assert abs(written["cost"] - float(sol.cost)) <= 1e-12 * abs(float(sol.cost))
     assert cli.main(["solve", "--nodes", "1", "--algorithm", "sqp", "--out", str(tmp_path)]) == 2
     assert "--nodes=1" in capsys.readouterr().err
+
+
+def test_solve_command_falls_back_to_the_sqp(variants, tmp_path, capsys):
+    """``jaxdetumble solve`` on the stalling scenario: the report says the SQP solved it again,
+    and solution.json has the fallback's converged optimum (that of jd.solve, the same programs)."""
+    from jaxdetumble import cli
+
+    sc = stalling_case(variants["paper"])
+    fields = ("mass", "inertia", "psi0", "v0", "omega0", "T", "x_lower", "x_upper", "u_lower", "u_upper")
+    toml = 'base = "paper"\n' + "".join(f"{f} = {np.asarray(getattr(sc, f)).tolist()}\n" for f in fields)
+    (tmp_path / "hard.toml").write_text(toml)
+    rc = cli.main(["solve", "--scenario", str(tmp_path / "hard.toml"), "--nodes", str(N), "--no-robot",
+                   "--out", str(tmp_path)])
+    out = capsys.readouterr().out
+    assert rc == 0 and "fallback: the augmented Lagrangian did not converge" in out, out
+    written = json.loads((tmp_path / "solution.json").read_text())
+    assert written["converged"] and written["fallback"]
+    one = jd.solve(sc, nodes=N)
+    assert abs(written["cost"] - float(one.cost)) <= 1e-12 * float(one.cost)
+    assert f"{int(one.stats.gn_iterations)} SQP steps" in out
