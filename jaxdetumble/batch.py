@@ -179,10 +179,11 @@ class Problems:
     """The per-element scenarios of a batch, built lazily per row (host numpy leaves).
 
     ``rows(idx)`` gives a batched Scenario of the elements ``idx``; ``-1`` gives a padding
-    element (NaN initial motion: it stops at its first iteration as NON_FINITE).
+    element (NaN initial motion: it stops at its first iteration as NON_FINITE). ``validate``:
+    refuse (ValueError naming it) an element that a Scenario's construction would refuse.
     """
 
-    def __init__(self, scenario, initial_states=None):
+    def __init__(self, scenario, initial_states=None, validate: bool = True):
         if not hasattr(scenario, "x_lower"):
             raise ValueError(f"scenario={scenario!r} is not a Scenario (see jaxdetumble.load_scenario)")
         leaves = jax.tree.map(np.asarray, scenario)
@@ -219,7 +220,8 @@ class Problems:
                           for f in ("x_lower", "x_upper")}
             fields.update(p0=self._x0[:, 0:3], psi0=self._x0[:, 3:6], v0=self._x0[:, 6:9], omega0=None)
             psidot0 = self._x0[:, 9:12]
-        validate_batch(fields, psidot0)
+        if validate:
+            validate_batch(fields, psidot0)
 
     def bounds_view(self) -> object:
         """The fields :func:`jaxdetumble.solve.check_solve_args` reads (the boxes,
@@ -626,7 +628,7 @@ class BatchSolver:
                                          chunk_size=FALLBACK_CHUNK * self.n_devices,
                                          devices=self.devices, pinned_host=False)
         fb, steps = self._fallback, self._fallback.steps_executed
-        (_, _, again), = fb.solve(Problems(problems.rows(a + redo)), [(0, len(redo))])
+        (_, _, again), = fb.solve(Problems(problems.rows(a + redo), validate=False), [(0, len(redo))])
         self.compile_seconds.update({f"fallback {k}": v for k, v in fb.compile_seconds.items()})
         self.steps_executed += fb.steps_executed - steps
         self.fallback_problems += len(redo)

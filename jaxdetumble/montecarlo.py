@@ -336,7 +336,9 @@ def run_study(scenario, n: int, seed: int = 0, *, out, uncertainty: bool = False
     ranges = [(a, min(n, a + chunk)) for a in range(0, n, chunk)]
     mine = [r for k, r in enumerate(ranges) if k % process_count == process_index]
     todo = [r for r in mine if not _chunk_path(out, *r).exists()]
-    problems = Problems(sample_scenarios(scenario, n, seed, uncertainty=uncertainty))
+    # The samples are the study's own draws, not inputs: one outside the scenario's box is
+    # solved and reported with its status (INFEASIBLE), not refused.
+    problems = Problems(sample_scenarios(scenario, n, seed, uncertainty=uncertainty), validate=False)
     bar = progress_bar(sum(b - a for a, b in todo), progress and bool(todo))
     t0 = time.perf_counter()
     verify_s = 0.0

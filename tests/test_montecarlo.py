@@ -164,7 +164,8 @@ def test_report_names_every_failure(tmp_path):
         "angular_momentum_base", "max_defect",
         "stationarity")}
     table.update(index=np.arange(n), status=status, converged=status == 0,
-                 gn_iterations=np.array([10, 12, 200, 11, 57]))
+                 gn_iterations=np.array([10, 12, 200, 11, 57]),
+                 fallback=np.array([False, True, False, False, False]))
     res = montecarlo.StudyResult(out=tmp_path, n=n, table=table, compile_seconds=1.0,
                                  solve_seconds=2.0, n_solved_now=n, devices="cpu:0",
                                  verify_note=None, config=dict(scenario_name="paper", seed=0,
@@ -175,6 +176,22 @@ def test_report_names_every_failure(tmp_path):
     assert "3 / 5 = 60.00 %" in text
     assert "| 2 | MAX_ITERATIONS |" in text and "| 4 | STALLED |" in text
     assert Status.STALLED.message in text
+    assert "solved again by the SQP fallback" in text and "1, of which 1 converged -- samples [1]" in text
+
+
+def test_samples_outside_the_box_are_reported_not_refused(tmp_path, scenario):
+    """A study's samples are its own draws: one whose initial rate lies outside the scenario's
+    box is solved and reported with its own status (solve_batch refuses such rows as inputs);
+    here they converge, the box binding from the first node after the fixed initial one."""
+    lo, hi = np.asarray(scenario.x_lower).copy(), np.asarray(scenario.x_upper).copy()
+    lo[9:], hi[9:] = -0.03, 0.03
+    tight = scenario.replace(x_lower=lo, x_upper=hi, omega0=np.zeros(3))
+    res = montecarlo.run_study(tight, 4, 0, out=tmp_path, nodes=N, chunk_size=4, schedule="map",
+                               write_report_files=False)
+    outside = np.max(np.abs(np.stack([res.table[f"omega0_{a}"] for a in "xyz"], axis=1)), axis=1) > 0.03
+    assert outside.any() and res.table["status"].shape == (4,)
+    with pytest.raises(ValueError, match=r"element \d: psidot0"):  # the same rows as inputs
+        jd.solve_batch(tight, np.asarray(jd.sample_initial_states(tight, 4, 0)), nodes=N)
 
 
 def test_solver_flags_reach_the_solver(tmp_path, monkeypatch, capsys):
