@@ -83,7 +83,7 @@ import numpy as np
 from jaxdetumble import mjcf, quaternions
 from jaxdetumble.mjcf import ModelOptions
 from jaxdetumble.model_layout import Layout, layout, simulation_model, with_grasp
-from jaxdetumble.robot.arm_motion import ArmMotion, plan_arm_motion, plan_arm_motion_arrays
+from jaxdetumble.robot.arm_motion import ArmMotion, plan_arm_motion, plan_arm_motion_arrays, with_solve_status
 from jaxdetumble.robot.model import RobotModel, paper_robot
 from jaxdetumble.servo import Reference, command, interp_nodes, reference
 from jaxdetumble.status import describe_flags
@@ -509,8 +509,8 @@ def _as_motion(plan, robot, batched: bool = False) -> ArmMotion:
         if not batched:
             return plan_arm_motion(plan, robot)
         planner = jax.vmap(plan_arm_motion_arrays, in_axes=(0, 0, 0, None))
-        return planner(jnp.asarray(plan.t), jnp.asarray(plan.states), jnp.asarray(plan.controls),
-                       robot)
+        return with_solve_status(planner(jnp.asarray(plan.t), jnp.asarray(plan.states),
+                                         jnp.asarray(plan.controls), robot), plan)
     raise ValueError(f"verify: expected a Solution or an ArmMotion, got {type(plan).__name__}")
 
 

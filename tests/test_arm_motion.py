@@ -208,6 +208,26 @@ def test_input_validation():
         plan_arm_motion(bad, substeps=0)
 
 
+def test_plan_of_a_failed_solve_is_flagged(solution, motion, robot):
+    """A trajectory whose solve did not converge (``converged`` False) is planned as given but
+    never reported ok (UNSOLVED, from its first node); a converged one is unchanged."""
+    failed = plan_arm_motion(types.SimpleNamespace(**vars(solution), converged=False), robot)
+    assert int(failed.status) == int(motion.status) | int(ArmMotionStatus.UNSOLVED)
+    assert not failed.ok and "did not converge" in failed.message
+    assert float(failed.first_violation_time) == float(solution.t[0])
+    np.testing.assert_array_equal(np.asarray(failed.q), np.asarray(motion.q))
+    same = plan_arm_motion(types.SimpleNamespace(**vars(solution), converged=True), robot)
+    assert int(same.status) == int(motion.status)
+
+
+@pytest.mark.parametrize("field, value, match", [
+    ("damping", -1.0, "damping=-1.0 must be >= 0"), ("closure_tolerance", -1.0, "closure_tolerance=-1.0"),
+    ("limit_zone", 0.0, "limit_zone=0.0"), ("foo", 1, r"unknown field\(s\) \['foo'\]")])
+def test_bad_planner_options_raise(solution, field, value, match):
+    with pytest.raises(ValueError, match=match):
+        plan_arm_motion(solution, **{field: value})
+
+
 def test_arm_motion_arrays_roundtrip(motion, tmp_path):
     arrays = arm_motion_arrays(motion)
     assert arrays["arm_q"].shape == (51, 2, 7) and arrays["arm_grasp_r"].shape == (2, 3)

@@ -21,7 +21,7 @@ import pytest
 
 from jaxdetumble import mjcf
 from jaxdetumble.dynamics import disturbance, state_derivative
-from jaxdetumble.robot import forward_kinematics, paper_robot, plan_arm_motion
+from jaxdetumble.robot import ArmMotionStatus, forward_kinematics, paper_robot, plan_arm_motion
 from jaxdetumble.rotations import rate_matrix_inv
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.robot.inverse_dynamics import arm_inverse_dynamics
@@ -312,6 +312,18 @@ def test_full_run_stops_the_target_and_flags_failures(motions, scenario, held_c)
     assert VerifyStatus.NOT_STOPPED not in VerifyStatus(int(held_c.status))
     assert not bool(held_c.full_horizon) and "shortened" in held_c.message
     assert bool(full.full_horizon) and "shortened" not in full.message
+
+
+def test_a_plan_from_a_failed_solve_is_never_ok(scenario, robot, held_c):
+    """The audit of session 23: an infeasible solve's plan came back ok from the planner and
+    the physics check. A Solution whose converged is False now sets the planner's UNSOLVED bit,
+    and verify's PLAN bit with it (the rollout is the same)."""
+    plan = _solution_like(scenario.v0, scenario.omega0, scenario)
+    failed = types.SimpleNamespace(**vars(plan), converged=np.asarray(False))
+    r = verify(failed, "held", scenario=scenario, options=SHORT, engine="mujoco")
+    assert VerifyStatus.PLAN in VerifyStatus(int(r.status)) and not r.ok
+    assert ArmMotionStatus.UNSOLVED in ArmMotionStatus(int(r.plan_status))
+    np.testing.assert_array_equal(np.asarray(r.max_weld_violation), np.asarray(held_c.max_weld_violation))
 
 
 def test_rollout_inputs_reproduce_the_rollout(motions, scenario, held_c):

@@ -70,6 +70,7 @@ class ArmMotionStatus(enum.IntFlag):
     SINGULAR = 4
     UNREACHABLE = 8
     NON_FINITE = 16
+    UNSOLVED = 32  # the target trajectory's solve did not converge (Solution.converged False)
 
 
 _FLAG_ORDER = (
@@ -78,7 +79,7 @@ _FLAG_ORDER = (
     ArmMotionStatus.SINGULAR,
     ArmMotionStatus.UNREACHABLE,
     ArmMotionStatus.NON_FINITE,
-)
+)  # the conditions plan_arm_motion_arrays computes, in its order (UNSOLVED is set from the Solution)
 
 STATUS_MESSAGES = {
     ArmMotionStatus.POSITION_LIMIT: "a joint leaves its position limits",
@@ -89,6 +90,10 @@ STATUS_MESSAGES = {
         "target leaves the arm's workspace"
     ),
     ArmMotionStatus.NON_FINITE: "the arm motion contains NaN or inf",
+    ArmMotionStatus.UNSOLVED: (
+        "the target trajectory comes from a solve that did not converge (see its status): not a "
+        "feasible optimum, the arms follow it as given"
+    ),
 }
 
 OK_MESSAGE = "ok: closed chain kept, within the joint limits, away from singularities"
@@ -378,9 +383,11 @@ def plan_arm_motion(solution, robot: RobotModel | None = None,
     robot = paper_robot() if robot is None else robot
     options = ArmMotionOptions() if options is None else options
     if option_fields:
+        unknown = sorted(set(option_fields) - {f.name for f in dataclasses.fields(ArmMotionOptions)})
+        if unknown:
+            raise ValueError(f"ArmMotionOptions: unknown field(s) {unknown}")
         options = dataclasses.replace(options, **option_fields)
-    if options.substeps < 1 or options.newton_iterations < 0:
-        raise ValueError("ArmMotionOptions: need substeps >= 1 and newton_iterations >= 0")
+    check_options(options)
     t = np.asarray(solution.t, dtype=np.float64)
     states = np.asarray(solution.states, dtype=np.float64)
     controls = np.asarray(solution.controls, dtype=np.float64)
@@ -392,7 +399,38 @@ def plan_arm_motion(solution, robot: RobotModel | None = None,
         )
     if np.any(np.diff(t) <= 0):
         raise ValueError("plan_arm_motion: node times must increase")
-    return plan_arm_motion_arrays(t, states, controls, robot, options)
+    return with_solve_status(plan_arm_motion_arrays(t, states, controls, robot, options), solution)
+
+
+def check_options(options: ArmMotionOptions) -> None:
+    """ValueError naming an ArmMotionOptions field whose value the planner cannot use."""
+    if not options.substeps >= 1 or not options.newton_iterations >= 0:
+        raise ValueError(f"ArmMotionOptions: need substeps >= 1 and newton_iterations >= 0, got "
+                         f"substeps={options.substeps!r}, newton_iterations={options.newton_iterations!r}")
+    for name in ("posture_gain", "limit_gain", "damping"):
+        if not getattr(options, name) >= 0:
+            raise ValueError(f"ArmMotionOptions: {name}={getattr(options, name)!r} must be >= 0")
+    for name in ("damping_threshold", "singular_threshold", "closure_tolerance", "max_step"):
+        if not getattr(options, name) > 0:
+            raise ValueError(f"ArmMotionOptions: {name}={getattr(options, name)!r} must be > 0")
+    if not 0 < options.limit_zone <= 0.5:
+        raise ValueError(f"ArmMotionOptions: limit_zone={options.limit_zone!r} must lie in (0, 0.5]")
+
+
+def with_solve_status(motion: ArmMotion, solution) -> ArmMotion:
+    """``motion`` with ``UNSOLVED`` set where ``solution.converged`` (if it has one; batched or
+    not) is False: a plan from a solve that did not converge is never reported ok."""
+    converged = getattr(solution, "converged", None)
+    if converged is None:
+        return motion
+    bad = ~np.asarray(converged, bool)
+    if not bad.any():
+        return motion
+    status = np.where(bad, np.asarray(motion.status) | int(ArmMotionStatus.UNSOLVED), np.asarray(motion.status))
+    first = np.where(bad, np.minimum(np.asarray(motion.first_violation_time), np.asarray(motion.t)[..., 0]),
+                     np.asarray(motion.first_violation_time))
+    return dataclasses.replace(motion, status=jnp.asarray(status, jnp.int32),
+                               first_violation_time=jnp.asarray(first))
 
 
 def _message(m: ArmMotion) -> str:
