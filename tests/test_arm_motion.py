@@ -206,6 +206,10 @@ def test_input_validation():
         plan_arm_motion(bad)
     with pytest.raises(ValueError, match="substeps"):
         plan_arm_motion(bad, substeps=0)
+    with pytest.raises(ValueError, match=r"plan_arm_motion_arrays: need .* got \(5,\), \(5, 11\)"):
+        plan_arm_motion_arrays(bad.t, bad.states, bad.controls, paper_robot())
+    with pytest.raises(ValueError, match=r"got \(1, 5\)"):
+        plan_arm_motion_arrays(bad.t[None], np.zeros((5, 12)), bad.controls, paper_robot())
 
 
 def test_plan_of_a_failed_solve_is_flagged(solution, motion, robot):

@@ -305,6 +305,11 @@ def plan_arm_motion_arrays(t, states, controls, robot: RobotModel,
     t = jnp.asarray(t, dtype=jnp.float64)
     states = jnp.asarray(states, dtype=t.dtype)
     controls = jnp.asarray(controls, dtype=t.dtype)
+    n = t.shape[0] if t.ndim == 1 else -1  # shapes are static: checked while tracing
+    if t.ndim != 1 or n < 2 or states.shape != (n, 12) or controls.shape != (n, 6):
+        raise ValueError(
+            f"plan_arm_motion_arrays: need t (n,), states (n, 12), controls (n, 6) with n >= 2 "
+            f"(vmap for a batch); got {t.shape}, {states.shape}, {controls.shape}")
     grasp = grasp_from_posture(robot, states[0, 0:3], states[0, 3:6])
 
     t_fine, x_fine, u_fine = interpolate_target(t, states, controls, opts.substeps)
