@@ -449,7 +449,8 @@ def _message(m: ArmMotion) -> str:
     w = np.asarray(m.manipulability_fine)
     for k, name in enumerate(ARM_NAMES):
         if ArmMotionStatus.UNREACHABLE in status:
-            i = int(np.argmax(np.max(closure[:, k], axis=-1)))
+            worst = np.max(np.where(np.isfinite(closure[:, k]), closure[:, k], -np.inf), axis=-1)
+            i = int(np.argmax(worst))  # the worst finite error (non-finite ones: NON_FINITE)
             lines.append(
                 f"arm {name}: worst closure error {closure[i, k, 0]:.3g} m / "
                 f"{closure[i, k, 1]:.3g} rad at t = {t_fine[i]:.3f} s"
@@ -465,11 +466,14 @@ def _message(m: ArmMotion) -> str:
     ):
         if flag in status:
             margin = np.degrees(np.asarray(getattr(m, field)))
-            for k, j in zip(*np.nonzero(~(margin >= 0))):
+            for k, j in zip(*np.nonzero(margin < 0)):
                 lines.append(
                     f"arm {ARM_NAMES[k]} joint {j + 1}: {what} limit exceeded by "
                     f"{-margin[k, j]:.3g} {unit}"
                 )
+    if ArmMotionStatus.NON_FINITE in status:  # one line, not a NaN "violation" per joint
+        first = int(np.argmax(~np.all(np.isfinite(np.asarray(m.q_fine).reshape(t_fine.size, -1)), axis=1)))
+        lines.append(f"non-finite joint motion from t = {t_fine[first]:.3f} s (a NaN or inf in the input?)")
     return "\n".join(lines)
 
 
