@@ -45,7 +45,7 @@ from jaxdetumble.batch import SCHEDULES, BatchSolution, BatchSolver, Problems, p
 from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.dynamics import world_inertia
 from jaxdetumble.sampling import sample_scenarios
-from jaxdetumble.scenario import SCENARIO_FIELDS, load_scenario
+from jaxdetumble.scenario import OPTIONAL_FIELDS, SCENARIO_FIELDS, load_scenario
 from jaxdetumble.solution import active_bound_counts
 from jaxdetumble.solve import check_solve_args
 from jaxdetumble.solver import HESSIANS, SolverOptions
@@ -196,6 +196,10 @@ def _flat_columns(name, a) -> dict:
 def _config(scenario, seed, uncertainty, method, nodes, options, chunk_size, verify, attitude):
     leaves = {f: (None if getattr(scenario, f) is None else np.asarray(getattr(scenario, f)).tolist())
               for f in SCENARIO_FIELDS}
+    # An optional field only where set (a study without it keeps its fingerprint), so that a
+    # changed max_rotation_angle is a different study, not a resume.
+    leaves.update({f: np.asarray(getattr(scenario, f)).tolist() for f in OPTIONAL_FIELDS
+                   if getattr(scenario, f) is not None})
     return dict(version=STUDY_VERSION, scenario_name=scenario.name, scenario=leaves, seed=seed,
                 uncertainty=bool(uncertainty), method=method, nodes=nodes, attitude=attitude,
                 options=dataclasses.asdict(options), chunk_size=chunk_size, verify=bool(verify))

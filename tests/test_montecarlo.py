@@ -106,6 +106,10 @@ def test_quaternion_study(tmp_path, scenario):
     np.testing.assert_allclose(np.asarray(res.table["cost"], dtype=float), ref.cost, rtol=1e-12)
     with pytest.raises(ValueError, match="max_rotation_angle"):  # the Euler form refuses it
         montecarlo.run_study(bounded, 4, 0, out=tmp_path, nodes=N, chunk_size=4, schedule="map")
+    # another rotation bound is another study, not a resume (session 23's audit: it resumed)
+    with pytest.raises(ValueError, match=r"holds a different study \(differs in \['scenario'\]\)"):
+        montecarlo.run_study(scenario.replace(max_rotation_angle=3.0), 4, 0, out=tmp_path, nodes=N,
+                             chunk_size=4, schedule="map", attitude="quaternion")
 
 
 def test_uncertainty_samples_the_target(tmp_path, scenario):
