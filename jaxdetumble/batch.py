@@ -619,8 +619,7 @@ class BatchSolver:
         """``sol`` (rows a.. of ``problems``) with the rows that ended in FALLBACK_STATUSES solved
         again with ``options.fallback_options`` (SolverOptions.fallback), ``stats.fallback`` set."""
         second = self.options.fallback_options
-        codes = [int(c) for c in _solver.FALLBACK_STATUSES]
-        redo = np.flatnonzero(np.isin(np.asarray(sol.status), codes)) if second is not None else []
+        redo = np.flatnonzero(_solver.needs_fallback(sol.status)) if second is not None else []
         if len(redo) == 0:
             return sol
         if self._fallback is None:  # small fixed chunks: one compiled shape, whatever the count
@@ -878,14 +877,14 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
     if problems.size == 0:
         raise ValueError("the batch is empty (B = 0)")
     check_solve_args(problems.bounds_view(), method, nodes, attitude)  # every element
+    opts = options or _solver.SolverOptions()
     if solver is None:
         solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                              chunk_size=chunk_size, width=width, devices=devices,
                              round_steps=round_steps, min_width=min_width,
                              batch_size=problems.size, host_tail=host_tail)
     elif ((solver.method, solver.nodes, solver.options, solver.options.fallback, solver.attitude)
-          != (method, nodes, options or _solver.SolverOptions(), (options or _solver.SolverOptions()).fallback,
-              attitude)):
+          != (method, nodes, opts, opts.fallback, attitude)):
         raise ValueError("solver= was built for another method, nodes, options or attitude")
     bar = progress_bar(problems.size, progress)
     try:

@@ -11,7 +11,7 @@ import jax
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.solve import check_solve_args, _solve, with_fallback
-from jaxdetumble.solver import FALLBACK_STATUSES, SolverOptions
+from jaxdetumble.solver import SolverOptions, needs_fallback
 from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.transcription import METHODS
@@ -33,17 +33,20 @@ def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude
     SQP fallback's (SolverOptions.fallback) included where it ran."""
     options = options or SolverOptions()
     check_solve_args(scenario, method, nodes, attitude)
-    t_compile = t_solve = 0.0
-    for opts in (options, options.fallback_options):
+
+    def timed(opts):
         t0 = time.perf_counter()
         compiled = _solve.lower(scenario, method, nodes, opts, attitude).compile()
         t1 = time.perf_counter()
         solution = jax.block_until_ready(compiled(scenario))[0]
-        t_compile, t_solve = t_compile + t1 - t0, t_solve + time.perf_counter() - t1
-        if opts is not options:
-            return with_fallback(solution), t_compile, t_solve
-        if options.fallback_options is None or int(solution.status) not in FALLBACK_STATUSES:
-            return solution, t_compile, t_solve
+        return solution, t1 - t0, time.perf_counter() - t1
+
+    solution, t_compile, t_solve = timed(options)
+    second = options.fallback_options
+    if second is None or not needs_fallback(solution.status):
+        return solution, t_compile, t_solve
+    again, c, s = timed(second)
+    return with_fallback(again), t_compile + c, t_solve + s
 
 
 def run(args) -> int:

@@ -15,7 +15,7 @@ from jaxdetumble import nlp as _nlp
 from jaxdetumble.dynamics import disturbance
 from jaxdetumble.scenario import traced
 from jaxdetumble.solution import Solution, SolveStats
-from jaxdetumble.solver import FALLBACK_STATUSES, SolverOptions, run
+from jaxdetumble.solver import SolverOptions, needs_fallback, run
 from jaxdetumble.status import Status
 from jaxdetumble.transcription import get_transcription
 
@@ -55,7 +55,7 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     if not traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
         sol = _solve(scenario, method, nodes, options, attitude)[0]
         second = options.fallback_options
-        if second is not None and not traced(sol.status) and int(sol.status) in FALLBACK_STATUSES:
+        if second is not None and not traced(sol.status) and needs_fallback(sol.status):
             sol = with_fallback(_solve(scenario, method, nodes, second, attitude)[0])
         return sol
     return _solve_differentiable(scenario, method, nodes, options, attitude)

@@ -51,6 +51,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax import lax
 
 from jaxdetumble import banded, banded_kernel
@@ -65,6 +66,11 @@ FALLBACKS = (None, "sqp")
 # The statuses that SolverOptions.fallback solves again (INFEASIBLE and NON_FINITE stand: the
 # SQP would report them too, after up to max_iterations more steps).
 FALLBACK_STATUSES = (Status.MAX_ITERATIONS, Status.STALLED)
+
+
+def needs_fallback(status):
+    """Where a concrete ``status`` (any shape) is one that SolverOptions.fallback solves again."""
+    return np.isin(np.asarray(status), [int(s) for s in FALLBACK_STATUSES])
 
 
 @dataclasses.dataclass(frozen=True)

@@ -89,7 +89,6 @@ from jaxdetumble.servo import Reference, command, interp_nodes, reference
 from jaxdetumble.status import describe_flags
 
 
-
 @functools.cache
 def _mjx_module():
     """``mujoco.mjx``, imported at first use (0.8 s, most of ``import jaxdetumble``'s own time)."""

@@ -305,11 +305,7 @@ def plan_arm_motion_arrays(t, states, controls, robot: RobotModel,
     t = jnp.asarray(t, dtype=jnp.float64)
     states = jnp.asarray(states, dtype=t.dtype)
     controls = jnp.asarray(controls, dtype=t.dtype)
-    n = t.shape[0] if t.ndim == 1 else -1  # shapes are static: checked while tracing
-    if t.ndim != 1 or n < 2 or states.shape != (n, 12) or controls.shape != (n, 6):
-        raise ValueError(
-            f"plan_arm_motion_arrays: need t (n,), states (n, 12), controls (n, 6) with n >= 2 "
-            f"(vmap for a batch); got {t.shape}, {states.shape}, {controls.shape}")
+    _check_shapes("plan_arm_motion_arrays", t, states, controls)  # static: checked while tracing
     grasp = grasp_from_posture(robot, states[0, 0:3], states[0, 3:6])
 
     t_fine, x_fine, u_fine = interpolate_target(t, states, controls, opts.substeps)
@@ -396,15 +392,17 @@ def plan_arm_motion(solution, robot: RobotModel | None = None,
     t = np.asarray(solution.t, dtype=np.float64)
     states = np.asarray(solution.states, dtype=np.float64)
     controls = np.asarray(solution.controls, dtype=np.float64)
-    n = t.shape[0]
-    if t.ndim != 1 or n < 2 or states.shape != (n, 12) or controls.shape != (n, 6):
-        raise ValueError(
-            f"plan_arm_motion: need t (n,), states (n, 12), controls (n, 6) with n >= 2; got "
-            f"{t.shape}, {states.shape}, {controls.shape}"
-        )
+    _check_shapes("plan_arm_motion", t, states, controls)
     if np.any(np.diff(t) <= 0):
         raise ValueError("plan_arm_motion: node times must increase")
     return with_solve_status(plan_arm_motion_arrays(t, states, controls, robot, options), solution)
+
+
+def _check_shapes(who, t, states, controls) -> None:
+    n = t.shape[0] if t.ndim == 1 else -1
+    if t.ndim != 1 or n < 2 or states.shape != (n, 12) or controls.shape != (n, 6):
+        raise ValueError(f"{who}: need t (n,), states (n, 12), controls (n, 6) with n >= 2 (vmap "
+                         f"plan_arm_motion_arrays for a batch); got {t.shape}, {states.shape}, {controls.shape}")
 
 
 def check_options(options: ArmMotionOptions) -> None:
