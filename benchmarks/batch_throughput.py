@@ -57,7 +57,7 @@ H200_CEILINGS = {"float64 matmul TFLOP/s": 51.0, "memory TB/s": 4.3}  # /work/sh
 def add_option_arguments(ap):
     """The SolverOptions flags (read back by :func:`_options`); shared with queue_profile."""
     ap.add_argument("--algorithm", default=None, choices=("augmented-lagrangian", "sqp"),
-                    help="SolverOptions.algorithm (default: SolverOptions' default)")
+                    help="SolverOptions.algorithm (default: the device's, jaxdetumble.default_options)")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
                     help="SolverOptions.hessian (default: SolverOptions' default)")
     ap.add_argument("--kernel-warps", type=int, default=None, choices=(1, 2, 4, 8),
@@ -145,6 +145,11 @@ def measure_ceilings(jax, jnp, device):
 
 
 def _options(jaxdetumble, args):
+    """The SolverOptions of the flags on top of the device's defaults (``default_options``: on a
+    GPU the SQP with its GPU settings unless ``--algorithm`` or ``--hessian`` is given)."""
+    import jax
+
+    platform = jax.local_devices(backend=args.device)[0].platform if args.device else None
     chosen = {k: v for k, v in (("algorithm", args.algorithm), ("hessian", args.hessian), ("linear_solver", args.linear_solver),
                                 ("kernel_warps", args.kernel_warps),
                                 ("kernel_refine", True if args.kernel_refine else None),
@@ -153,7 +158,7 @@ def _options(jaxdetumble, args):
                                 ("sqp_curvature_float32", True if args.sqp_curvature_float32 else None),
                                 ("line_search_steps", args.line_search_steps))
               if v is not None}
-    return jaxdetumble.SolverOptions(**chosen)
+    return jaxdetumble.default_options(platform, **chosen)
 
 
 def step_cost(jax, jaxdetumble, scenario, x0, method, nodes, options, device, width=8):

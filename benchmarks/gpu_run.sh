@@ -65,6 +65,11 @@
 #                                     with its GPU options: queue_profile at B = 100,000 (first
 #                                     execution, warm with the previous result held, and freed), then
 #                                     batch_throughput warm at B = 100,000 and 10,000 (about 7 minutes)
+#   bash benchmarks/gpu_run.sh defaults the platform's default options (no solver flags:
+#                                     jaxdetumble.default_options, the SQP's GPU settings) end to
+#                                     end: batch_throughput warm at B = 100,000 and 10,000, the
+#                                     README's main command, a solve_batch against single solves,
+#                                     `jaxdetumble montecarlo --n 100000` (about 6 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -134,6 +139,33 @@ if [ "$PART" = pinned ]; then  # the Solutions through pinned host memory (about
     --results "$OUT/queue_profile.md" >> "$LOG" 2>&1
   bt 110 q100k_pinned queue --batch-sizes 100000 --chunk-size 100000 --repeats 1 --no-ceilings --no-flops "${G[@]}"
   bt 80 q10k_pinned queue --repeats 1 --no-ceilings --no-flops "${G[@]}"
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = defaults ]; then  # the platform's default options (no solver flags) end to end
+  # (about 9 minutes): batch_throughput at B = 100,000 and 10,000, the README's main command,
+  # solve_batch against single solves, the 100,000-sample study
+  bt 110 q100k_defaults queue --batch-sizes 100000 --chunk-size 100000 --repeats 1 --no-ceilings --no-flops
+  bt 80 q10k_defaults queue --repeats 1 --no-ceilings --no-flops
+  echo "== solve $(date -u +%T)" >> "$LOG"
+  timeout 80 python3 -m jaxdetumble.cli solve --scenario paper --out "$OUT/paper" --no-robot >> "$LOG" 2>&1
+  rm -f "$OUT"/paper/*.png "$OUT"/paper/*.npz
+  echo "== batch against single $(date -u +%T)" >> "$LOG"
+  timeout 130 python3 - >> "$LOG" 2>&1 <<'PY'
+import jax, numpy as np, jaxdetumble as jd
+batch = jd.sample_scenarios(jd.load_scenario("paper"), 6, 1)
+opts = jd.default_options()
+print("defaults:", opts.algorithm, opts.sqp_written_out, opts.sqp_curvature_float32, opts.line_search_steps)
+b = jd.solve_batch(batch, nodes=20)
+for i in range(6):
+    one = jd.solve(jax.tree.map(lambda a: a[i], batch), nodes=20)
+    print(i, int(b.status[i]), int(one.status), int(b.stats.gn_iterations[i]), int(one.stats.gn_iterations),
+          float(b.cost[i]), float(one.cost), "rel %.2e" % (abs(float(b.cost[i]) - float(one.cost)) / float(one.cost)),
+          "states %.2e" % float(np.max(np.abs(np.asarray(b.states[i]) - np.asarray(one.states)))))
+PY
+  echo "== montecarlo $(date -u +%T)" >> "$LOG"
+  t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
+    >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
+  cp /tmp/mc100k/report.md "$OUT/mc_report.md" 2>/dev/null
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = pipe ]; then  # one chunk profiled, then two chunks pipelined (about 6 minutes)

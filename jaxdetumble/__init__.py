@@ -15,6 +15,7 @@ from jaxdetumble.solution import Solution as Solution  # noqa: E402
 from jaxdetumble.solution import SolveStats as SolveStats  # noqa: E402
 from jaxdetumble.solve import solve as solve  # noqa: E402
 from jaxdetumble.solver import SolverOptions as SolverOptions  # noqa: E402
+from jaxdetumble.solver import default_options as default_options  # noqa: E402
 from jaxdetumble.status import Status as Status  # noqa: E402
 from jaxdetumble.batch import BatchSolution as BatchSolution  # noqa: E402
 from jaxdetumble.batch import BatchSolver as BatchSolver  # noqa: E402

@@ -500,7 +500,8 @@ class BatchSolver:
             raise ValueError(f"pinned_host={pinned_host!r} must be True or False")
         self.pinned_host = pinned_host
         self.method, self.nodes, self.attitude = method, nodes, attitude
-        self.options = options or _solver.SolverOptions()
+        # None: the platform's defaults (solver.default_options: the SQP's GPU settings on a GPU)
+        self.options = options or _solver.default_options(self.devices[0].platform)
         self.schedule = schedule
         self.n_devices = len(self.devices)
         self.mesh = Mesh(np.array(self.devices), (_AXIS,))
@@ -877,14 +878,14 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
     if problems.size == 0:
         raise ValueError("the batch is empty (B = 0)")
     check_solve_args(problems.bounds_view(), method, nodes, attitude)  # every element
-    opts = options or _solver.SolverOptions()
     if solver is None:
         solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                              chunk_size=chunk_size, width=width, devices=devices,
                              round_steps=round_steps, min_width=min_width,
                              batch_size=problems.size, host_tail=host_tail)
     elif ((solver.method, solver.nodes, solver.options, solver.options.fallback, solver.attitude)
-          != (method, nodes, opts, opts.fallback, attitude)):
+          != (method, nodes, opts := options or _solver.default_options(solver.devices[0].platform),
+              opts.fallback, attitude)):
         raise ValueError("solver= was built for another method, nodes, options or attitude")
     bar = progress_bar(problems.size, progress)
     try:

@@ -24,22 +24,25 @@ def add_solver_arguments(parser: argparse.ArgumentParser) -> None:
     from jaxdetumble.solver import ALGORITHMS
 
     parser.add_argument("--algorithm", default=None, choices=ALGORITHMS,
-                        help="SolverOptions.algorithm (default augmented-lagrangian; sqp: the "
-                             "defects kept as constraints, the exact Hessian of the Lagrangian)")
+                        help="SolverOptions.algorithm (default: augmented-lagrangian on the CPU, "
+                             "on a GPU sqp with its GPU settings, jaxdetumble.default_options; sqp: "
+                             "the defects kept as constraints, the exact Hessian of the Lagrangian)")
     parser.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
-                        help="any other SolverOptions field, repeatable (e.g. --algorithm sqp "
-                             "--option sqp_written_out=True --option sqp_curvature_float32=True "
-                             "--option line_search_steps=3: the fastest measured on a GPU)")
+                        help="any other SolverOptions field, repeatable (e.g. --option "
+                             "rho0=1e5; with --algorithm or hessian=... the platform's defaults "
+                             "give way to SolverOptions')")
 
 
-def solver_options(args, **chosen):
+def solver_options(args, platform=None, **chosen):
     """The SolverOptions of ``add_solver_arguments``'s flags on top of the subcommand's own
-    fields in ``chosen`` (ValueError naming a bad one)."""
+    fields in ``chosen`` (ValueError naming a bad one) and of ``platform``'s defaults
+    (``solver.default_options``: the SQP's GPU settings on a GPU unless ``--algorithm`` or a
+    ``hessian`` is given)."""
     from jaxdetumble.solver import options_from_strings
 
     if args.algorithm is not None:
         chosen["algorithm"] = args.algorithm
-    return options_from_strings(args.option, **chosen)
+    return options_from_strings(args.option, platform, **chosen)
 
 
 def _parser(modules) -> argparse.ArgumentParser:

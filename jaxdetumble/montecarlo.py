@@ -322,12 +322,12 @@ def run_study(scenario, n: int, seed: int = 0, *, out, uncertainty: bool = False
     """
     if not isinstance(n, int) or isinstance(n, bool) or n < 1:
         raise ValueError(f"n={n!r} must be a positive integer")
-    options = options or SolverOptions()
     check_solve_args(scenario, method, nodes, attitude)  # ValueError before any work
     out = Path(out)
     solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                          chunk_size=chunk_size, width=width, devices=devices,
                          round_steps=round_steps, batch_size=n)
+    options = solver.options  # None: the devices' defaults (solver.default_options)
     chunk = solver.chunk_size
     verifier, verify_note = find_verifier() if verify else (None, None)
     config = _config(scenario, seed, uncertainty, method, nodes, options, chunk, verify, attitude)
@@ -512,7 +512,7 @@ def run(args) -> int:
     devices = jax.local_devices(backend=args.device) if args.device else jax.local_devices()
     chosen = {k: v for k, v in (("max_iterations", args.max_iterations), ("hessian", args.hessian))
               if v is not None}
-    options = solver_options(args, **chosen)
+    options = solver_options(args, devices[0].platform, **chosen)
     scenario = load_scenario(args.scenario)
     if args.verify and (note := find_verifier()[1]):
         print(f"jaxdetumble montecarlo: verification unavailable: {note}; solving only",

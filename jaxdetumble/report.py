@@ -11,7 +11,7 @@ import jax
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.solve import check_solve_args, _solve, with_fallback
-from jaxdetumble.solver import SolverOptions, needs_fallback
+from jaxdetumble.solver import default_options, needs_fallback
 from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.transcription import METHODS
@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude="euler"):
     """Solve with compile time measured apart: returns (solution, compile_s, solve_s), the
     SQP fallback's (SolverOptions.fallback) included where it ran."""
-    options = options or SolverOptions()
+    options = options or default_options()
     check_solve_args(scenario, method, nodes, attitude)
 
     def timed(opts):

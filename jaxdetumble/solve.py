@@ -15,7 +15,7 @@ from jaxdetumble import nlp as _nlp
 from jaxdetumble.dynamics import disturbance
 from jaxdetumble.scenario import traced
 from jaxdetumble.solution import Solution, SolveStats
-from jaxdetumble.solver import SolverOptions, needs_fallback, run
+from jaxdetumble.solver import SolverOptions, default_options, needs_fallback, run
 from jaxdetumble.status import Status
 from jaxdetumble.transcription import get_transcription
 
@@ -51,7 +51,7 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     """
     check_solve_args(scenario, method, nodes, attitude)
     nodes = int(nodes)
-    options = options or SolverOptions()
+    options = options or default_options()  # the SQP's GPU settings on a GPU
     if not traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
         sol = _solve(scenario, method, nodes, options, attitude)[0]
         second = options.fallback_options

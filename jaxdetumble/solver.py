@@ -215,10 +215,30 @@ class SolverOptions:
         return 2000 if free_time else 500
 
 
-def options_from_strings(pairs, **chosen) -> SolverOptions:
+# The options where none are given, on an NVIDIA GPU: the SQP with its GPU options, the fastest
+# measured there (H100, B = 100,000: 10,552 solved/s, every problem converged, against the
+# augmented Lagrangian's ~5,400 at the first execution; benchmarks/RESULTS.md, sessions 21-24).
+# On the CPU SolverOptions() stays (the augmented Lagrangian: shorter compiles, README "SQP").
+GPU_DEFAULTS = dict(algorithm="sqp", sqp_written_out=True, sqp_curvature_float32=True,
+                    line_search_steps=3)
+
+
+def default_options(platform: str | None = None, **chosen) -> SolverOptions:
+    """The SolverOptions used where none are given, with the fields in ``chosen``: on the
+    ``platform`` ``"gpu"`` (default: JAX's default backend) and unless ``algorithm`` or
+    ``hessian`` (an augmented-Lagrangian setting) is chosen, :data:`GPU_DEFAULTS` underneath;
+    elsewhere ``SolverOptions(**chosen)``."""
+    platform = jax.default_backend() if platform is None else platform
+    own = platform == "gpu" and "algorithm" not in chosen and "hessian" not in chosen
+    return SolverOptions(**{**(GPU_DEFAULTS if own else {}), **chosen})
+
+
+def options_from_strings(pairs, platform: str | None = None, **chosen) -> SolverOptions:
     """SolverOptions from ``NAME=VALUE`` strings (the command line's ``--option``), on top of
     the fields in ``chosen``: VALUE a Python literal (``1e-8``, ``3``, ``True``, ``None``) or else
-    a plain string (``fused``). A bad name or value raises ValueError naming the pair."""
+    a plain string (``fused``). A bad name or value raises ValueError naming the pair. Fields
+    not set are :func:`default_options`' for ``platform`` (the SQP's GPU settings on a GPU unless
+    ``algorithm`` or ``hessian`` is set)."""
     fields = [f.name for f in dataclasses.fields(SolverOptions)]
     for pair in pairs:
         name, sep, text = (part.strip() for part in pair.partition("="))
@@ -233,7 +253,7 @@ def options_from_strings(pairs, **chosen) -> SolverOptions:
         except TypeError as e:  # e.g. a string where a number belongs
             raise ValueError(f"option {pair!r}: {name}={value!r} is not valid ({e})") from None
         chosen[name] = value
-    return SolverOptions(**chosen)
+    return default_options(platform, **chosen)
 
 
 class Box(NamedTuple):

@@ -3,6 +3,7 @@ optimality conditions, the augmented-Lagrangian solver, and its failure modes.""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import jax
@@ -225,6 +226,44 @@ def test_options_from_strings():
                         ("rho0=abc", "rho0"), ("line_search_steps=0", "line_search_steps")]:
         with pytest.raises(ValueError, match=match):
             options_from_strings([pair])
+
+
+def test_default_options_by_platform():
+    """``default_options``: SolverOptions() on the CPU; on a GPU the SQP with its GPU settings,
+    unless the algorithm or an augmented-Lagrangian Hessian is chosen; the command line and a
+    BatchSolver on CPU devices follow it."""
+    import argparse
+
+    from jaxdetumble import cli
+    from jaxdetumble.batch import BatchSolver
+    from jaxdetumble.solver import GPU_DEFAULTS, options_from_strings
+
+    assert jd.default_options("cpu") == jd.SolverOptions() == jd.default_options()  # CI: no GPU
+    gpu = jd.default_options("gpu")
+    assert {k: getattr(gpu, k) for k in GPU_DEFAULTS} == GPU_DEFAULTS and gpu.algorithm == "sqp"
+    assert gpu == jd.SolverOptions(algorithm="sqp", sqp_written_out=True, sqp_curvature_float32=True,
+                                   line_search_steps=3)
+    assert jd.default_options("gpu", rho0=1e5) == dataclasses.replace(gpu, rho0=1e5)
+    for chosen in (dict(algorithm="augmented-lagrangian"), dict(hessian="auto"), dict(algorithm="sqp")):
+        assert jd.default_options("gpu", **chosen) == jd.SolverOptions(**chosen)
+    assert options_from_strings(["line_search_steps=2"], "gpu") == dataclasses.replace(gpu, line_search_steps=2)
+    assert options_from_strings(["hessian=auto"], "gpu") == jd.SolverOptions(hessian="auto")
+    args = argparse.Namespace(algorithm=None, option=[])
+    assert cli.solver_options(args, "gpu") == gpu and cli.solver_options(args, "cpu") == jd.SolverOptions()
+    args.algorithm = "augmented-lagrangian"
+    assert cli.solver_options(args, "gpu").line_search_steps == jd.SolverOptions().line_search_steps
+    assert BatchSolver(nodes=N, devices=jax.devices("cpu")).options == jd.SolverOptions()
+
+
+def test_gpu_defaults_solve_to_ipopt(solved):
+    """The GPU's default options (written-out curvature, in float32, three trial lengths), run
+    here on the CPU: the same optimum as IPOPT's, and KKT to its tolerance (the float32
+    curvature changes the steps' matrix only, never the stopping test)."""
+    sc, _, ref = solved["paper"]
+    sol = jd.solve(sc, nodes=N, options=jd.default_options("gpu"))
+    assert_matches_ipopt(sol, ref)
+    assert float(sol.stats.max_defect) <= 1e-10 and float(sol.stats.stationarity) <= SQP.kkt_tol
+    assert_kkt(sc, sol, N, touches_upper_x=True)
 
 
 def test_solve_command_refuses_a_bad_option(tmp_path, capsys):
