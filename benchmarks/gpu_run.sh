@@ -70,6 +70,10 @@
 #                                     end: batch_throughput warm at B = 100,000 and 10,000, the
 #                                     README's main command, a solve_batch against single solves,
 #                                     `jaxdetumble montecarlo --n 100000` (about 6 minutes)
+#   bash benchmarks/gpu_run.sh chunks the default options at B = 100,000 in the default chunk and
+#                                     in one of 131072, then B = 10,000 with the ceilings (5 min)
+#   bash benchmarks/gpu_run.sh plain  no arguments at all: B = 100,000 in the default chunk with
+#                                     the default options, then the 100,000-sample study (4 min)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -166,6 +170,22 @@ PY
   t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
     >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
   cp /tmp/mc100k/report.md "$OUT/mc_report.md" 2>/dev/null
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = chunks ]; then  # the default options at B = 100,000 in the default (memory-sized)
+  # chunk and in one chunk of 131072, then B = 10,000 with the FLOP/s and bytes/s ceilings
+  # (about 5 minutes)
+  bt 120 q100k_default_chunk queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  bt 120 q100k_chunk131072 queue --batch-sizes 100000 --chunk-size 131072 --repeats 1 --no-ceilings --no-flops
+  bt 120 q10k_flops queue --repeats 1
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = plain ]; then  # what a user gets with no arguments at all: B = 100,000 in the
+  # default chunk with the default options, then the 100,000-sample study (about 4 minutes)
+  bt 120 q100k_plain queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  echo "== montecarlo $(date -u +%T)" >> "$LOG"
+  t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
+    >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = pipe ]; then  # one chunk profiled, then two chunks pipelined (about 6 minutes)

@@ -424,13 +424,18 @@ def _next_pow2(n):
 # and Solution) and 0.5 MB a lane (one step's workspace).
 QUEUE_PROBLEM_BYTES, QUEUE_LANE_BYTES = 0.12e6, 0.6e6
 QUEUE_CHUNK_MAX, QUEUE_WIDTH_MAX = 131072, 8192
+# The share of the device's memory (``bytes_limit``: XLA's allocator, 75 % of the card by default)
+# one chunk may take by the estimate above. 0.4: on an 80 GB H100 (limit about 64 GB) 131072
+# (estimated 20.6 GB; measured 126 kB a problem, 16.5 GB), where 0.3 gave 65536, and B = 100,000
+# ran at 7624 against 10,364 solved/s in one chunk (benchmarks/RESULTS.md, session 24).
+QUEUE_MEMORY_SHARE = 0.4
 
 
 def queue_chunk_default(device) -> int:
     """The accelerator's default queue chunk: the largest power of two up to QUEUE_CHUNK_MAX
-    whose problems and lanes (a quarter of the chunk, at most QUEUE_WIDTH_MAX) fit in 30 % of
-    the device's memory (16384 where the device does not say; ``BatchSolver.solve`` has two
-    chunks on the device at once). Every chunk ends in a tail of
+    whose problems and lanes (a quarter of the chunk, at most QUEUE_WIDTH_MAX) fit in
+    QUEUE_MEMORY_SHARE of the device's memory (16384 where the device does not say;
+    ``BatchSolver.solve`` has two chunks on the device at once). Every chunk ends in a tail of
     up to ``max_iterations`` narrow steps, so one large chunk beats several small ones
     (benchmarks/queue_model.py: B = 100,000 about twice as fast in one chunk as in chunks of
     16384)."""
@@ -440,7 +445,7 @@ def queue_chunk_default(device) -> int:
         return 16384
     chunk = QUEUE_CHUNK_MAX
     while chunk > 1024 and (chunk * QUEUE_PROBLEM_BYTES + min(chunk // 4, QUEUE_WIDTH_MAX)
-                            * QUEUE_LANE_BYTES) > 0.3 * limit:
+                            * QUEUE_LANE_BYTES) > QUEUE_MEMORY_SHARE * limit:
         chunk //= 2
     return chunk
 

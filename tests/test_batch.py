@@ -419,16 +419,19 @@ class _FakeAccelerator:
 
 def test_queue_chunk_default_fits_device_memory():
     """The accelerator's queue chunk: the largest power of two (at most QUEUE_CHUNK_MAX) whose
-    problems and lanes fit in 30 % of the device's memory; 16384 where it does not say."""
-    from jaxdetumble.batch import (QUEUE_CHUNK_MAX, QUEUE_LANE_BYTES, QUEUE_PROBLEM_BYTES,
-                                   QUEUE_WIDTH_MAX, queue_chunk_default)
+    problems and lanes fit in QUEUE_MEMORY_SHARE (0.4) of the device's memory; 16384 where it
+    does not say."""
+    from jaxdetumble.batch import (QUEUE_CHUNK_MAX, QUEUE_LANE_BYTES, QUEUE_MEMORY_SHARE,
+                                   QUEUE_PROBLEM_BYTES, QUEUE_WIDTH_MAX, queue_chunk_default)
 
     need = lambda c: c * QUEUE_PROBLEM_BYTES + min(c // 4, QUEUE_WIDTH_MAX) * QUEUE_LANE_BYTES  # noqa: E731
     assert queue_chunk_default(_FakeAccelerator(None)) == 16384
-    assert queue_chunk_default(_FakeAccelerator(80e9)) == QUEUE_CHUNK_MAX  # H100: 21 GB
+    # an 80 GB H100: XLA's limit about 64 GB (75 %), and one chunk of 131072 (20.6 GB)
+    assert queue_chunk_default(_FakeAccelerator(0.75 * 81559 * 2**20)) == QUEUE_CHUNK_MAX
+    assert QUEUE_MEMORY_SHARE == 0.4
     for limit in (4e9, 16e9, 24e9, 40e9):
         c = queue_chunk_default(_FakeAccelerator(limit))
-        assert c & (c - 1) == 0 and need(c) <= 0.3 * limit < need(2 * c), (limit, c)
+        assert c & (c - 1) == 0 and need(c) <= 0.4 * limit < need(2 * c), (limit, c)
 
 
 def _mixed(batch):
