@@ -74,6 +74,7 @@
 #                                     in one of 131072, then B = 10,000 with the ceilings (5 min)
 #   bash benchmarks/gpu_run.sh plain  no arguments at all: B = 100,000 in the default chunk with
 #                                     the default options, then the 100,000-sample study (4 min)
+#   bash benchmarks/gpu_run.sh plain10k B = 10,000 with no arguments, then with 8192 lanes (3 min)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -186,6 +187,12 @@ if [ "$PART" = plain ]; then  # what a user gets with no arguments at all: B = 1
   echo "== montecarlo $(date -u +%T)" >> "$LOG"
   t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
     >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = plain10k ]; then  # B = 10,000 with no arguments (the default chunk, 16384 with
+  # padding, and width, a quarter of it), then with 8192 lanes (about 3 minutes)
+  bt 100 q10k_plain queue --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  bt 100 q10k_w8192 queue --chunk-size 0 --width 8192 --repeats 1 --no-ceilings --no-flops
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = pipe ]; then  # one chunk profiled, then two chunks pipelined (about 6 minutes)

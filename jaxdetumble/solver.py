@@ -216,8 +216,8 @@ class SolverOptions:
 
 
 # The options where none are given, on an NVIDIA GPU: the SQP with its GPU options, the fastest
-# measured there (H100, B = 100,000: 10,552 solved/s, every problem converged, against the
-# augmented Lagrangian's ~5,400 at the first execution; benchmarks/RESULTS.md, sessions 21-24).
+# measured there (H100, B = 100,000: 10,502 solved/s with no arguments, every problem converged;
+# the augmented Lagrangian about 5,400 at the first execution; benchmarks/RESULTS.md, 21-24).
 # On the CPU SolverOptions() stays (the augmented Lagrangian: shorter compiles, README "SQP").
 GPU_DEFAULTS = dict(algorithm="sqp", sqp_written_out=True, sqp_curvature_float32=True,
                     line_search_steps=3)
