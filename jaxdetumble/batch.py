@@ -450,6 +450,16 @@ def queue_chunk_default(device) -> int:
     return chunk
 
 
+def queue_width_default(problems: int) -> int:
+    """The accelerator's default queue width for a device's ``problems`` (the batch's real
+    ones, not the chunk's padding): a quarter of them, at most QUEUE_WIDTH_MAX (wider, a step's
+    workspace grows and its cost per problem no longer falls; queue_model: width 8192 against
+    25000 at B = 100,000). H100, B = 10,000: 2500 lanes (chunk 10000) 9051 solved/s, 4096 lanes
+    (a quarter of the padded chunk of 16384, the rule before session 24) 7997, 8192 lanes 6904
+    (benchmarks/RESULTS.md, session 24)."""
+    return max(1, min(problems // 4, QUEUE_WIDTH_MAX))
+
+
 @jax.jit
 def _gather(tree, idx):
     return jax.tree.map(lambda a: a[idx], tree)
@@ -528,11 +538,10 @@ class BatchSolver:
             self.width = width or 1
         elif schedule == "queue":
             # CPU: a vmapped step of 8 problems costs ~0.9 ms each against ~1.25 ms for one
-            # (benchmarks/RESULTS.md, 2026-12-15); elsewhere a quarter of the chunk (H200: a
-            # step of 4000 costs 28 ms, of 1000 12 ms).
-            # At most QUEUE_WIDTH_MAX lanes: wider, a step's workspace grows and its cost per
-            # problem no longer falls (queue_model: width 8192 against 25000 at B = 100,000).
-            self.width = min(width or (8 if on_cpu else max(1, min(local // 4, QUEUE_WIDTH_MAX))), local)
+            # (benchmarks/RESULTS.md, 2026-12-15); elsewhere a quarter of the batch's problems
+            # a device (queue_width_default; H200: a step of 4000 costs 28 ms, of 1000 12 ms).
+            real = -(-min(batch_size or self.chunk_size, self.chunk_size) // self.n_devices)
+            self.width = min(width or (8 if on_cpu else queue_width_default(real)), local)
         else:
             self.width = width or max(1, local)
         self.round_steps = round_steps

@@ -434,6 +434,14 @@ def test_queue_chunk_default_fits_device_memory():
         assert c & (c - 1) == 0 and need(c) <= 0.4 * limit < need(2 * c), (limit, c)
 
 
+def test_queue_width_default_follows_the_real_problems():
+    """A quarter of a device's real problems (not of the chunk's padding), at most 8192."""
+    from jaxdetumble.batch import QUEUE_WIDTH_MAX, queue_width_default
+
+    assert [queue_width_default(n) for n in (1, 3, 1000, 10000, 40000, 100000)] == [1, 1, 250, 2500, 8192, 8192]
+    assert QUEUE_WIDTH_MAX == 8192
+
+
 def _mixed(batch):
     leaves, treedef = jax.tree_util.tree_flatten_with_path(batch)
     return jax.tree_util.tree_unflatten(
