@@ -9,8 +9,9 @@ augmented Lagrangian whose multipliers change only between inner problems:
   ``[[W + Sigma + delta I, J^T], [J, -I / rho]] [dz; dlam] = -[g + J^T lam; c]``, i.e. one
   symmetric positive definite block-tridiagonal solve
   ``(W + Sigma + delta I + rho J^T J) dz = -(g_beta + J^T (lam + rho c))`` and
-  ``dlam = rho (c + J dz)`` (``rho = SolverOptions.sqp_rho``; as ``rho -> inf`` the exact
-  KKT step; at a fixed point ``c = 0`` exactly, whatever ``rho``).
+  ``dlam = rho (c + J dz)`` (``rho = SolverOptions.sqp_rho``, raised with the objective's
+  curvature where it is large, :func:`regularisation`; as ``rho -> inf`` the exact KKT step; at
+  a fixed point ``c = 0`` exactly, whatever ``rho``).
 - Inertia: the matrix is positive definite iff ``W + Sigma`` is on the null space of ``J`` (for
   ``rho`` large), the condition of a descent step; where the Cholesky factorisation fails the
   step is rejected and ``delta`` raised (1e-4, then x8; /3 after a success), IPOPT's inertia
@@ -52,11 +53,33 @@ _ETA = 1e-4  # Armijo constant
 _S_THETA, _S_PHI = 1.1, 2.3  # switching-condition exponents
 _DELTA_FIRST, _DELTA_UP, _DELTA_DOWN = 1e-4, 8.0, 3.0  # inertia correction
 INFEASIBLE_DEFECT = 1e-6  # max |c| (SI) above which a stall is reported INFEASIBLE
+# The objective curvature (scaled units, :func:`objective_curvature`) above which ``rho`` grows
+# with it: the default distribution's reaches about 10 (paper 0.31), a motion 1e-2 of the
+# paper's 5254 (benchmarks/RESULTS.md, session 24).
+CURVATURE_REF = 10.0
 
 
 def empty_filter(dtype) -> jax.Array:
     """(2, FILTER_SIZE): the filter's (theta, phi) entries, +inf where empty."""
     return jnp.full((2, FILTER_SIZE), jnp.inf, dtype)
+
+
+def objective_curvature(nlp: NLP) -> jax.Array:
+    """The cost's curvature in the solver's units, ``w2 h max(s_u)^2 / cost_scale``: about the
+    Gauss-Newton diagonal of a control. Large for motions far inside their boxes (the cost,
+    and so ``cost_scale``, falls as the motion squared; the scales are the boxes')."""
+    n_x = nlp.transcription.state_dim
+    s_u = jnp.max(nlp.scale[n_x:n_x + 6])
+    return nlp.model.w2 * (nlp.T_scale / nlp.nodes) * s_u**2 / nlp.cost_scale
+
+
+def regularisation(nlp: NLP, opts) -> jax.Array:
+    """The KKT system's ``rho``: ``sqp_rho``, times ``objective_curvature / CURVATURE_REF`` where
+    that exceeds 1. The step meets the linearised defects only to ``dlam / rho``, so ``rho`` must
+    dominate the curvature: with ``sqp_rho`` alone a target moving at 1e-4 of the paper's speeds
+    (curvature 5e7) ran to 500 steps, 15 % below IPOPT's cost (defects unmet), and at 1e-3 stopped
+    2.9e-5 from it; scaled, both converge in 4 steps to 1e-14 (RESULTS.md, session 24)."""
+    return opts.sqp_rho * jnp.maximum(1.0, objective_curvature(nlp) / CURVATURE_REF)
 
 
 def _linearised_defects(d, dZ, dT):
@@ -121,7 +144,7 @@ def step(nlp: NLP, opts, s):
     filt = jnp.where(upd, jnp.inf, s.filter)
 
     # The regularised KKT step with the exact Hessian of the Lagrangian.
-    rho = opts.sqp_rho
+    rho = regularisation(nlp, opts)
     D, O, e, cTT = d.normal(rho)
     cD, cO, ce, cc = curvature(nlp, s.Z.z, s.T.z, d.r, s.lam, opts.sqp_written_out,
                                opts.sqp_curvature_float32)
@@ -147,6 +170,7 @@ def step(nlp: NLP, opts, s):
     phi = _objective(nlp, d.r, s.Z.z, s.T.z, beta)
     slope = jnp.vdot(fbZ, dZ) + fbT * dT
     alphas = alpha_max * 0.5 ** jnp.arange(opts.line_search_steps, dtype=D.dtype)
+    level = 1e-14 * (1.0 + jnp.abs(phi))
 
     def judge(a):
         Zt, zTt = s.Z.z + a * dZ, s.T.z + a * dT
@@ -157,7 +181,12 @@ def step(nlp: NLP, opts, s):
         armijo = ph <= phi + _ETA * a * slope
         enough = (th <= (1 - _GAMMA) * theta) | (ph <= phi - _GAMMA * theta)
         blocked = jnp.any((th >= filt[0]) & (ph >= filt[1]))
-        good = jnp.isfinite(ph) & jnp.isfinite(th) & (th <= theta_max) & ~blocked & jnp.where(f_type, armijo, enough)
+        # A flat step (objective, slope and defects at rounding level: the primal point already
+        # optimal, only the bound multipliers to move, e.g. a target nearly at rest) is taken.
+        flat = ((jnp.abs(slope) * a <= level) & (ph <= phi + level)
+                & (th <= theta + 1e-14 * (1.0 + theta)))
+        good = jnp.isfinite(ph) & jnp.isfinite(th) & (th <= theta_max) & (
+            (~blocked & jnp.where(f_type, armijo, enough)) | flat)
         return good, f_type
 
     first, f_first = judge(alphas[0])

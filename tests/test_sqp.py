@@ -192,6 +192,25 @@ def test_targets_nearly_or_exactly_at_rest(variants, v0, omega0):
     assert float(sol.cost) >= float(sc.w2) * (P0 @ P0 + L0 @ L0) / float(sc.T) * (1 - 1e-4)
 
 
+@pytest.mark.parametrize("scale", [1e-3, 1e-4])
+def test_slow_motions_solve_to_ipopt(variants, scale):
+    """The paper's motion slowed 1000 and 10,000 times, with the GPU's default options: the
+    cost's curvature in the solver's units grows as 1 / motion^2 (sqp.objective_curvature), and
+    the KKT system's rho with it (sqp.regularisation), so the defects are met to rounding and the
+    cost is IPOPT's (with sqp_rho alone: 2.9e-5 off, and MAX_ITERATIONS 15 % off); the final,
+    flat steps (changes at rounding level) are taken."""
+    paper = variants["paper"]
+    sc = paper.replace(v0=paper.v0 * scale, omega0=paper.omega0 * scale)
+    opts = jd.default_options("gpu")
+    nlp = _nlp.build_nlp(sc, "trapezoidal", N)
+    assert float(sqp.regularisation(nlp, opts)) > 1e3 * opts.sqp_rho
+    assert float(sqp.regularisation(_nlp.build_nlp(paper, "trapezoidal", N), opts)) == opts.sqp_rho
+    sol = jd.solve(sc, nodes=N, options=opts)
+    ref = IpoptReference(nodes=N).solve(sc)
+    assert bool(sol.converged) and int(sol.stats.gn_iterations) <= 10, (sol.message, int(sol.stats.gn_iterations))
+    assert abs(float(sol.cost) - ref.cost) <= 1e-9 * ref.cost, (float(sol.cost), ref.cost)
+
+
 def test_infeasible_problem_is_reported(variants):
     """10 kg m/s of momentum cannot be removed with 0.01 N in 10 s."""
     paper = variants["paper"]
