@@ -78,7 +78,7 @@ def regularisation(nlp: NLP, opts) -> jax.Array:
     that exceeds 1. The step meets the linearised defects only to ``dlam / rho``, so ``rho`` must
     dominate the curvature: with ``sqp_rho`` alone a target moving at 1e-4 of the paper's speeds
     (curvature 5e7) ran to 500 steps, 15 % below IPOPT's cost (defects unmet), and at 1e-3 stopped
-    2.9e-5 from it; scaled, both converge in 4 steps to 1e-14 (RESULTS.md, session 24)."""
+    2.9e-5 from it; scaled, both converge in 4 steps to within 1e-15 of it (RESULTS.md, 24)."""
     return opts.sqp_rho * jnp.maximum(1.0, objective_curvature(nlp) / CURVATURE_REF)
 
 
