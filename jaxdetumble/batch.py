@@ -631,10 +631,13 @@ class BatchSolver:
             yield a, b, self._with_fallback(problems, a, sol)
 
     def _with_fallback(self, problems: Problems, a: int, sol: BatchSolution) -> BatchSolution:
-        """``sol`` (rows a.. of ``problems``) with the rows that ended in FALLBACK_STATUSES solved
-        again with ``options.fallback_options`` (SolverOptions.fallback), ``stats.fallback`` set."""
+        """``sol`` (rows a.. of ``problems``) with the rows ``solver.needs_fallback`` names (a
+        failed status, or a converged slow motion) solved again with ``options.fallback_options``
+        (SolverOptions.fallback) and, where ``solver.keeps_fallback``, replaced, ``stats.fallback``
+        set."""
         second = self.options.fallback_options
-        redo = np.flatnonzero(_solver.needs_fallback(sol.status)) if second is not None else []
+        redo = (np.flatnonzero(_solver.needs_fallback(sol.status, sol.stats.curvature))
+                if second is not None else [])
         if len(redo) == 0:
             return sol
         if self._fallback is None:  # small fixed chunks: one compiled shape, whatever the count
@@ -646,7 +649,8 @@ class BatchSolver:
         self.compile_seconds.update({f"fallback {k}": v for k, v in fb.compile_seconds.items()})
         self.steps_executed += fb.steps_executed - steps
         self.fallback_problems += len(redo)
-        again = with_fallback(again.solution)
+        keep = _solver.keeps_fallback(np.asarray(sol.status)[redo], again.status)
+        redo, again = redo[keep], jax.tree.map(lambda a: np.asarray(a)[keep], with_fallback(again.solution))
 
         def put(x, y):
             x = np.array(x)

@@ -54,7 +54,7 @@ from jaxdetumble.study_report import format_vec, write_report
 
 STUDY_VERSION = 1
 _STATS = ("gn_iterations", "outer_iterations", "max_defect", "max_bound_violation", "stationarity",
-          "penalty", "barrier", "fallback")
+          "penalty", "barrier", "curvature", "fallback")
 _TRAJECTORY = ("t", "states", "controls", "disturbance")
 
 
@@ -299,7 +299,8 @@ def _table(chunk: dict) -> dict:
     cols["peak_force"] = np.max(np.linalg.norm(dis[..., :3], axis=-1), axis=-1)
     cols["peak_torque"] = np.max(np.linalg.norm(dis[..., 3:], axis=-1), axis=-1)
     for k in _STATS:
-        cols[k] = chunk[f"stats_{k}"]
+        if f"stats_{k}" in chunk:  # chunk files written before a field existed lack it
+            cols[k] = chunk[f"stats_{k}"]
     if "active_bounds" in chunk:  # chunk files written before the field existed lack it
         for g, v in active_bound_counts(chunk["active_bounds"]).items():
             cols[f"active_{g}"] = v

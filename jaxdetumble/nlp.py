@@ -89,6 +89,15 @@ def build_nlp(scenario, method: str = "trapezoidal", nodes: int = 50, attitude: 
     return dataclasses.replace(nlp, cost_scale=jnp.maximum(cost0, 1e-12))
 
 
+def objective_curvature(nlp: NLP) -> jax.Array:
+    """The cost's curvature in the solver's units, ``w2 h max(s_u)^2 / cost_scale``: about the
+    Gauss-Newton diagonal of a control. Large for motions far inside their boxes (the cost,
+    and so ``cost_scale``, falls as the motion squared; the scales are the boxes')."""
+    n_x = nlp.transcription.state_dim
+    s_u = jnp.max(nlp.scale[n_x:n_x + 6])
+    return nlp.model.w2 * (nlp.T_scale / nlp.nodes) * s_u**2 / nlp.cost_scale
+
+
 def with_parameters(nlp: NLP, scenario) -> NLP:
     """``nlp`` with every value that depends on ``scenario`` recomputed from it (model, ``w1``,
     bounds, boundary conditions, a fixed T) and the scales kept: the same NLP in the same

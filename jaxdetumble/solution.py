@@ -24,8 +24,13 @@ class SolveStats:
     stationarity: jax.Array  # KKT error (Lagrangian gradient and complementarity)
     penalty: jax.Array  # final augmented-Lagrangian penalty rho
     barrier: jax.Array  # final barrier parameter
-    # True where SolverOptions.fallback solved it again (the augmented Lagrangian ended
-    # MAX_ITERATIONS or STALLED): every other field is then the fallback solve's
+    # the cost's curvature in the solver's units (nlp.objective_curvature): large where the
+    # motion is slow for its boxes (paper 0.31; the default distribution: median 0.16, p99 4.2, max 60)
+    curvature: jax.Array
+    # True where SolverOptions.fallback solved it again and its result is returned (the augmented
+    # Lagrangian ended MAX_ITERATIONS or STALLED, or converged on a slow motion, curvature above
+    # solver.FALLBACK_CURVATURE, and the fallback converged too): every other field is then the
+    # fallback solve's
     fallback: jax.Array
 
 

@@ -15,7 +15,7 @@ from jaxdetumble import nlp as _nlp
 from jaxdetumble.dynamics import disturbance
 from jaxdetumble.scenario import traced
 from jaxdetumble.solution import Solution, SolveStats
-from jaxdetumble.solver import SolverOptions, default_options, needs_fallback, run
+from jaxdetumble.solver import SolverOptions, default_options, keeps_fallback, needs_fallback, run
 from jaxdetumble.status import Status
 from jaxdetumble.transcription import get_transcription
 
@@ -55,8 +55,10 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     if not traced(scenario):  # nothing can be differentiated: skip the custom_jvp dispatch
         sol = _solve(scenario, method, nodes, options, attitude)[0]
         second = options.fallback_options
-        if second is not None and not traced(sol.status) and needs_fallback(sol.status):
-            sol = with_fallback(_solve(scenario, method, nodes, second, attitude)[0])
+        if (second is not None and not traced(sol.status)
+                and needs_fallback(sol.status, sol.stats.curvature)):
+            again = _solve(scenario, method, nodes, second, attitude)[0]
+            sol = with_fallback(again) if keeps_fallback(sol.status, again.status) else sol
         return sol
     return _solve_differentiable(scenario, method, nodes, options, attitude)
 
@@ -135,7 +137,8 @@ def solution_from_state(problem, scenario, state) -> Solution:
     stats = SolveStats(
         gn_iterations=state.steps, outer_iterations=state.outer, max_defect=state.max_defect,
         max_bound_violation=jnp.maximum(bound_violation, 0.0), stationarity=state.kkt_error,
-        penalty=state.rho, barrier=state.beta, fallback=jnp.zeros((), bool))
+        penalty=state.rho, barrier=state.beta, curvature=_nlp.objective_curvature(problem),
+        fallback=jnp.zeros((), bool))
     model = live.model
     return Solution(
         t=jnp.linspace(0.0, 1.0, problem.nodes + 1) * T, T=T,

@@ -68,9 +68,28 @@ FALLBACKS = (None, "sqp")
 FALLBACK_STATUSES = (Status.MAX_ITERATIONS, Status.STALLED)
 
 
-def needs_fallback(status):
-    """Where a concrete ``status`` (any shape) is one that SolverOptions.fallback solves again."""
-    return np.isin(np.asarray(status), [int(s) for s in FALLBACK_STATUSES])
+# The cost curvature (nlp.objective_curvature) above which a converged augmented-Lagrangian
+# solve is solved again by the fallback too: its absolute defect tolerance (1e-10 SI) leaves a
+# slow motion's cost off by about 1e-7 at curvature 5e3 (the paper's motion at 1e-2), 4e-6 at
+# 5e5 (1e-3) and 1.5e-4 at 5e7 (1e-4), where the SQP meets IPOPT's to 1e-15 (RESULTS.md, 24).
+FALLBACK_CURVATURE = 5e4
+
+
+def needs_fallback(status, curvature=None):
+    """Where SolverOptions.fallback solves again (concrete arrays, any shape): a ``status`` in
+    FALLBACK_STATUSES, or a converged solve whose ``curvature`` (``stats.curvature``) exceeds
+    FALLBACK_CURVATURE (a slow motion)."""
+    status = np.asarray(status)
+    again = np.isin(status, [int(s) for s in FALLBACK_STATUSES])
+    if curvature is not None:
+        again |= (status == int(Status.CONVERGED)) & (np.asarray(curvature) > FALLBACK_CURVATURE)
+    return again
+
+
+def keeps_fallback(first_status, second_status):
+    """Where the fallback's result replaces the first solve's: always after a failed first
+    solve, after a converged one (a slow motion) only where the fallback converged too."""
+    return (np.asarray(first_status) != int(Status.CONVERGED)) | (np.asarray(second_status) == int(Status.CONVERGED))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -44,7 +44,7 @@ from jax import lax
 
 from jaxdetumble import banded
 from jaxdetumble import solver as S
-from jaxdetumble.nlp import NLP, local_model, scaled_residuals
+from jaxdetumble.nlp import NLP, local_model, objective_curvature, scaled_residuals
 from jaxdetumble.status import Status
 
 FILTER_SIZE = 16
@@ -54,23 +54,14 @@ _S_THETA, _S_PHI = 1.1, 2.3  # switching-condition exponents
 _DELTA_FIRST, _DELTA_UP, _DELTA_DOWN = 1e-4, 8.0, 3.0  # inertia correction
 INFEASIBLE_DEFECT = 1e-6  # max |c| (SI) above which a stall is reported INFEASIBLE
 # The objective curvature (scaled units, :func:`objective_curvature`) above which ``rho`` grows
-# with it: the default distribution's reaches about 10 (paper 0.31), a motion 1e-2 of the
-# paper's 5254 (benchmarks/RESULTS.md, session 24).
+# with it: the default distribution's median 0.16, p99 4.2, max 60 (10,000 samples; paper
+# 0.31), a motion 1e-2 of the paper's 5254 (benchmarks/RESULTS.md, session 24).
 CURVATURE_REF = 10.0
 
 
 def empty_filter(dtype) -> jax.Array:
     """(2, FILTER_SIZE): the filter's (theta, phi) entries, +inf where empty."""
     return jnp.full((2, FILTER_SIZE), jnp.inf, dtype)
-
-
-def objective_curvature(nlp: NLP) -> jax.Array:
-    """The cost's curvature in the solver's units, ``w2 h max(s_u)^2 / cost_scale``: about the
-    Gauss-Newton diagonal of a control. Large for motions far inside their boxes (the cost,
-    and so ``cost_scale``, falls as the motion squared; the scales are the boxes')."""
-    n_x = nlp.transcription.state_dim
-    s_u = jnp.max(nlp.scale[n_x:n_x + 6])
-    return nlp.model.w2 * (nlp.T_scale / nlp.nodes) * s_u**2 / nlp.cost_scale
 
 
 def regularisation(nlp: NLP, opts) -> jax.Array:

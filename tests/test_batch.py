@@ -16,6 +16,7 @@ import pytest
 
 import jaxdetumble as jd
 from jaxdetumble import host_transfer
+from jaxdetumble import solver as _solver
 from benchmarks.queue_model import lock_steps, queue_replay
 from jaxdetumble.batch import (FALLBACK_CHUNK, BatchSolution, BatchSolver, Problems, queue_widths,
                                solve_batch)
@@ -385,14 +386,21 @@ def test_fallback_in_a_batch(scenario, batch, singles):
     from test_sqp import stalling_case
 
     hard = stalling_case(scenario)
-    both = jax.tree.map(lambda a, b: jnp.stack([a[0], b]), batch, hard)
+    # and a slow motion (the paper's at 1e-3), converged by the augmented Lagrangian to its
+    # absolute tolerance only: solved again too (stats.curvature above FALLBACK_CURVATURE)
+    slow = scenario.replace(v0=scenario.v0 * 1e-3, omega0=scenario.omega0 * 1e-3)
+    three = jax.tree.map(lambda a, b, c: jnp.stack([a[0], b, c]), batch, hard, slow)
     solver = BatchSolver(nodes=N)
-    bs = solve_batch(both, nodes=N, solver=solver)
-    np.testing.assert_array_equal(bs.stats.fallback, [False, True])
-    assert bs.n_converged == 2 and solver.fallback_problems == 1
+    bs = solve_batch(three, nodes=N, solver=solver)
+    np.testing.assert_array_equal(bs.stats.fallback, [False, True, True])
+    assert bs.n_converged == 3 and solver.fallback_problems == 2
+    assert float(bs.stats.curvature[2]) > _solver.FALLBACK_CURVATURE > 100 * float(bs.stats.curvature[0])
     assert solver._fallback.chunk_size == FALLBACK_CHUNK * solver.n_devices  # one small shape
-    ref = IpoptReference(nodes=N).solve(hard)
-    assert abs(float(bs.cost[1]) - ref.cost) <= 1e-8 * ref.cost, (float(bs.cost[1]), ref.cost)
+    for i, sc in ((1, hard), (2, slow)):
+        ref = IpoptReference(nodes=N).solve(sc)
+        assert abs(float(bs.cost[i]) - ref.cost) <= 1e-8 * ref.cost, (i, float(bs.cost[i]), ref.cost)
+        one = jd.solve(sc, nodes=N)  # the same choice alone
+        assert bool(one.stats.fallback) and abs(float(one.cost) - float(bs.cost[i])) <= 1e-12 * ref.cost
     np.testing.assert_array_equal(bs.states[0], np.asarray(singles[0].states))
     assert not bs.stats.fallback.flags.writeable
 

@@ -177,14 +177,19 @@ def test_targets_nearly_or_exactly_at_rest(variants, v0, omega0):
     """Nearly at rest the scaled objective's curvature is (box / control)^2 ~ 1e8 and the
     augmented Lagrangian's penalty must grow past 1e10 (it once reported these INFEASIBLE);
     exactly at rest the initial guess is optimal and its flat step is taken (once STALLED).
-    Both converge on their own (no fallback) to IPOPT's cost (relative 1e-4: the defect
-    tolerance is 1e-10 SI against a motion of 1e-4)."""
+    All three converge on their own; being slow motions for their boxes (stats.curvature above
+    solver.FALLBACK_CURVATURE: the augmented Lagrangian's absolute 1e-10 SI defect tolerance
+    against a motion of 1e-4 left the cost up to 1e-4 off), they are solved again by the SQP
+    fallback, to IPOPT's cost."""
     paper = variants["paper"]
     sc = paper.replace(v0=np.array([v0, 0.0, 0.0]), omega0=np.array([0.0, 0.0, omega0]))
+    first = jd.solve(sc, nodes=N, options=jd.SolverOptions(fallback=None))
+    assert bool(first.converged), first.message
+    assert float(first.stats.curvature) > _solver.FALLBACK_CURVATURE
     sol = jd.solve(sc, nodes=N)
-    assert bool(sol.converged) and not bool(sol.stats.fallback), sol.message
+    assert bool(sol.converged) and bool(sol.stats.fallback), sol.message
     ref = IpoptReference(nodes=N).solve(sc)
-    assert abs(float(sol.cost) - ref.cost) <= 1e-4 * ref.cost + 1e-15, (float(sol.cost), ref.cost)
+    assert abs(float(sol.cost) - ref.cost) <= 1e-8 * ref.cost + 1e-15, (float(sol.cost), ref.cost)
     # no plan beats the momentum bound of the README, (|P0|^2 + |L0|^2) / T (w1 = 0, w2 = 1)
     assert float(sc.w1) == 0.0 and np.all(np.asarray(sc.psi0) == 0.0)
     P0 = float(sc.mass) * np.asarray(sc.v0)
@@ -195,10 +200,11 @@ def test_targets_nearly_or_exactly_at_rest(variants, v0, omega0):
 @pytest.mark.parametrize("scale", [1e-3, 1e-4])
 def test_slow_motions_solve_to_ipopt(variants, scale):
     """The paper's motion slowed 1000 and 10,000 times, with the GPU's default options: the
-    cost's curvature in the solver's units grows as 1 / motion^2 (sqp.objective_curvature), and
+    cost's curvature in the solver's units grows as 1 / motion^2 (nlp.objective_curvature), and
     the KKT system's rho with it (sqp.regularisation), so the defects are met to rounding and the
     cost is IPOPT's (with sqp_rho alone: 2.9e-5 off, and MAX_ITERATIONS 15 % off); the final,
-    flat steps (changes at rounding level) are taken."""
+    flat steps (changes at rounding level) are taken. The CPU's default (the augmented
+    Lagrangian) hands them to the SQP fallback: its own result was 4e-6 and 1.5e-4 off."""
     paper = variants["paper"]
     sc = paper.replace(v0=paper.v0 * scale, omega0=paper.omega0 * scale)
     opts = jd.default_options("gpu")
@@ -209,6 +215,8 @@ def test_slow_motions_solve_to_ipopt(variants, scale):
     ref = IpoptReference(nodes=N).solve(sc)
     assert bool(sol.converged) and int(sol.stats.gn_iterations) <= 10, (sol.message, int(sol.stats.gn_iterations))
     assert abs(float(sol.cost) - ref.cost) <= 1e-9 * ref.cost, (float(sol.cost), ref.cost)
+    cpu = jd.solve(sc, nodes=N)
+    assert bool(cpu.stats.fallback) and abs(float(cpu.cost) - ref.cost) <= 1e-9 * ref.cost, (float(cpu.cost), ref.cost)
 
 
 def test_infeasible_problem_is_reported(variants):
