@@ -11,7 +11,7 @@ import jax
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
 from jaxdetumble.solve import check_solve_args, _solve, with_fallback
-from jaxdetumble.solver import default_options, keeps_fallback, needs_fallback
+from jaxdetumble.solver import FALLBACK_CURVATURE, default_options, keeps_fallback, needs_fallback
 from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.transcription import METHODS
@@ -65,7 +65,11 @@ def run(args) -> int:
     print(f"peak base force {s['peak_base_force_N']:.4g} N   peak base torque {s['peak_base_torque_Nm']:.4g} N m")
     sqp = options.algorithm == "sqp" or s["fallback"]
     steps, updates = ("SQP steps", "barrier updates") if sqp else ("Gauss-Newton steps", "multiplier updates")
-    if s["fallback"]:
+    if s["fallback"] and float(solution.stats.curvature) > FALLBACK_CURVATURE:
+        print(f"fallback: a slow motion for its boxes (curvature {float(solution.stats.curvature):.3g} > "
+              f"{FALLBACK_CURVATURE:g}), where the augmented Lagrangian's absolute defect tolerance "
+              "limits its accuracy; solved again with the SQP (SolverOptions.fallback)")
+    elif s["fallback"]:
         print("fallback: the augmented Lagrangian did not converge (MAX_ITERATIONS or STALLED); "
               "solved again with the SQP (SolverOptions.fallback)")
     print(f"iterations {s['gn_iterations']} {steps}, {s['outer_iterations']} {updates};"

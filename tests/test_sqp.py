@@ -345,3 +345,11 @@ def test_solve_command_falls_back_to_the_sqp(variants, tmp_path, capsys):
     one = jd.solve(sc, nodes=N)
     assert abs(written["cost"] - float(one.cost)) <= 1e-12 * float(one.cost)
     assert f"{int(one.stats.gn_iterations)} SQP steps" in out
+    # a slow motion: the augmented Lagrangian converged, the report says why it went again
+    paper = variants["paper"]
+    v0, om = (np.asarray(paper.v0) * 1e-3).tolist(), (np.asarray(paper.omega0) * 1e-3).tolist()
+    (tmp_path / "slow.toml").write_text(f'base = "paper"\nv0 = {v0}\nomega0 = {om}\n')
+    rc = cli.main(["solve", "--scenario", str(tmp_path / "slow.toml"), "--nodes", str(N), "--no-robot",
+                   "--out", str(tmp_path / "slow")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "fallback: a slow motion for its boxes" in out, out
