@@ -10,8 +10,8 @@ import jax
 
 from jaxdetumble.io import save_solution, summary
 from jaxdetumble.scenario import load_scenario
-from jaxdetumble.solve import check_solve_args, _solve, with_fallback
-from jaxdetumble.solver import FALLBACK_CURVATURE, default_options, keeps_fallback, needs_fallback
+from jaxdetumble.solve import check_solve_args, _solve, fallback_result
+from jaxdetumble.solver import FALLBACK_CURVATURE, default_options, needs_fallback
 from jaxdetumble.attitude import ATTITUDES
 from jaxdetumble.cli import add_solver_arguments, solver_options
 from jaxdetumble.transcription import METHODS
@@ -46,8 +46,7 @@ def timed_solve(scenario, method="trapezoidal", nodes=50, options=None, attitude
     if second is None or not needs_fallback(solution.status, solution.stats.curvature):
         return solution, t_compile, t_solve
     again, c, s = timed(second)
-    chosen = with_fallback(again) if keeps_fallback(solution.status, again.status) else solution
-    return chosen, t_compile + c, t_solve + s
+    return fallback_result(solution, again), t_compile + c, t_solve + s
 
 
 def run(args) -> int:

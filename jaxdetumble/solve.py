@@ -57,8 +57,7 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
         second = options.fallback_options
         if (second is not None and not traced(sol.status)
                 and needs_fallback(sol.status, sol.stats.curvature)):
-            again = _solve(scenario, method, nodes, second, attitude)[0]
-            sol = with_fallback(again) if keeps_fallback(sol.status, again.status) else sol
+            sol = fallback_result(sol, _solve(scenario, method, nodes, second, attitude)[0])
         return sol
     return _solve_differentiable(scenario, method, nodes, options, attitude)
 
@@ -67,6 +66,12 @@ def with_fallback(sol: Solution) -> Solution:
     """``sol`` (a fallback solve's result) with ``stats.fallback`` set."""
     flag = jnp.ones(jnp.shape(sol.stats.fallback), bool)
     return dataclasses.replace(sol, stats=dataclasses.replace(sol.stats, fallback=flag))
+
+
+def fallback_result(first: Solution, again: Solution) -> Solution:
+    """The Solution returned after a fallback solve (one problem, concrete): ``again`` marked
+    (:func:`with_fallback`) where :func:`jaxdetumble.solver.keeps_fallback`, else ``first``."""
+    return with_fallback(again) if keeps_fallback(first.status, again.status) else first
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3, 4))

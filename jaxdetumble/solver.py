@@ -105,9 +105,10 @@ class SolverOptions:
     # default Monte-Carlo distribution 12.5 steps a problem against 25.5 and 10000/10000
     # converged against 9993 (10,000 samples, benchmarks/RESULTS.md session 17).
     algorithm: str = "augmented-lagrangian"
-    # The augmented Lagrangian's second opinion: where it ends MAX_ITERATIONS or STALLED, the
-    # problem is solved again from the initial guess with this algorithm ("sqp"; None: not at
-    # all) and its result, marked ``stats.fallback``, is returned (jaxdetumble.solve with a
+    # The augmented Lagrangian's second opinion: where it ends MAX_ITERATIONS or STALLED, or
+    # converges on a slow motion (needs_fallback), the problem is solved again from the initial
+    # guess with this algorithm ("sqp"; None: not at all) and its result, marked
+    # ``stats.fallback``, is returned where keeps_fallback (jaxdetumble.solve with a
     # concrete scenario, every batch schedule; not under jit, vmap or a derivative). On random
     # scenarios the augmented Lagrangian stalls where active position bounds make the Gauss-
     # Newton model poor, and the SQP converges (README, "The SQP fallback"). A host-side

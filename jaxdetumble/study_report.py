@@ -70,7 +70,8 @@ def write_report(result: StudyResult) -> dict:
         fb = np.asarray(t["fallback"], bool)
         idx = [int(i) for i in np.asarray(t["index"])[fb]]
         lines.append(f"- solved again by the SQP fallback (the augmented Lagrangian ended "
-                     f"MAX_ITERATIONS or STALLED): {len(idx)}, of which {int(np.sum(fb & conv))} "
+                     f"MAX_ITERATIONS or STALLED, or converged on a slow motion): {len(idx)}, of "
+                     f"which {int(np.sum(fb & conv))} "
                      f"converged -- samples {idx[:50]}{' ...' if len(idx) > 50 else ''}")
     if result.verify_note:
         lines.append(f"- verification: **unavailable** -- {result.verify_note}")
