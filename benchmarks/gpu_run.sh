@@ -75,6 +75,9 @@
 #   bash benchmarks/gpu_run.sh plain  no arguments at all: B = 100,000 in the default chunk with
 #                                     the default options, then the 100,000-sample study (4 min)
 #   bash benchmarks/gpu_run.sh plain10k B = 10,000 with no arguments, then with 8192 lanes (3 min)
+#   bash benchmarks/gpu_run.sh again  no arguments: B = 10,000 (default chunk), the same in the
+#                                     padded chunk of 16384, B = 100,000, then the 100,000-sample
+#                                     study (about 5.5 minutes)
 # Run from the repository root on the GPU machine, with the wheels of ../shared/device/wheels
 # copied to .whl/ (once: `printf '/.whl/\n/.site/\n' >> .git/info/exclude; mkdir -p .whl;
 # cp ../shared/device/wheels/*.whl .whl/`; the device call carries `.whl`; timeout_s 595).
@@ -187,6 +190,18 @@ if [ "$PART" = plain ]; then  # what a user gets with no arguments at all: B = 1
   echo "== montecarlo $(date -u +%T)" >> "$LOG"
   t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
     >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = again ]; then  # no arguments, after session 25's changes (the SQP's continued
+  # backtracking, chunks in multiples of 1024): B = 10,000 in the default chunk and in 16384,
+  # B = 100,000, the 100,000-sample study (about 5.5 minutes)
+  bt 100 q10k_again queue --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  bt 100 q10k_chunk16384 queue --chunk-size 16384 --repeats 1 --no-ceilings --no-flops
+  bt 120 q100k_again queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  echo "== montecarlo $(date -u +%T)" >> "$LOG"
+  t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
+    >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
+  cp /tmp/mc100k/report.md "$OUT/mc_report.md" 2>/dev/null
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = plain10k ]; then  # B = 10,000 with no arguments (the default chunk, 16384 with

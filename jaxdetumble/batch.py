@@ -419,6 +419,17 @@ def _next_pow2(n):
     return 1 << max(0, math.ceil(math.log2(max(n, 1))))
 
 
+CHUNK_GRAIN = 1024  # default chunks above it are multiples of it (below: powers of two)
+
+
+def _chunk_for(n):
+    """The default chunk that holds ``n`` problems: the next power of two up to CHUNK_GRAIN, above
+    it the next multiple of CHUNK_GRAIN (few compiled shapes, little padding: B = 10,000 runs in a
+    chunk of 10240, not 16384, whose 6384 padding problems each took a lane-step and a Solution;
+    H100: 8340 solved/s with 16384, RESULTS.md session 25)."""
+    return _next_pow2(n) if n <= CHUNK_GRAIN else -(-n // CHUNK_GRAIN) * CHUNK_GRAIN
+
+
 # The queue's device memory (CPU memory_analysis of the compiled chunk, benchmarks/RESULTS.md
 # 2026-12-15, with margin): about 0.1 MB a queued problem (its data, solver state, final state
 # and Solution) and 0.5 MB a lane (one step's workspace).
@@ -478,8 +489,8 @@ class BatchSolver:
     choice.
 
     ``batch_size``: the number of problems it will solve, if known; the default chunk is then
-    at most the next power of two (so that a small batch on an accelerator does not run a
-    16384-problem chunk of padding). ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
+    at most its next power of two up to 1024, above it its next multiple of 1024
+    (:func:`_chunk_for`: a batch on an accelerator does not run a chunk of padding). ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
     once all its problems are solved (ranges in order for "vmap" / "map" / "queue"; in order of
     completion for "refill"). ``compile_seconds`` maps each compiled program to its compile
     time; ``steps_executed`` counts the lane-steps computed (width x lock-steps, the queue's
@@ -528,8 +539,8 @@ class BatchSolver:
         else:
             default_chunk = (queue_chunk_default(self.devices[0]) * len(self.devices)
                              if schedule == "queue" else 4096)
-        # A default chunk no larger than the batch needs (a power of two: few compiled shapes).
-        chunk = chunk_size or min(default_chunk, _next_pow2(batch_size or default_chunk))
+        # A default chunk no larger than the batch needs (_chunk_for: few compiled shapes).
+        chunk = chunk_size or min(default_chunk, _chunk_for(batch_size or default_chunk))
         self.chunk_size = -(-chunk // self.n_devices) * self.n_devices  # a multiple of the devices
         local = self.chunk_size // self.n_devices
         if schedule == "vmap":  # the whole local chunk in lock-step

@@ -303,6 +303,7 @@ class SolverState(NamedTuple):
     exact: jax.Array  # hessian="auto": the exact Hessian is in use
     filter: jax.Array  # algorithm="sqp": (2, sqp.FILTER_SIZE) filter entries (theta, phi)
     theta0: jax.Array  # algorithm="sqp": |c|_1 at the first step (-1 before it)
+    ls_start: jax.Array  # algorithm="sqp": the first trial length's fraction of the longest step
 
 
 def _gradient(nlp: NLP, d, lam, rho):
@@ -511,7 +512,7 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
         kkt_error=f64(jnp.inf), max_defect=f64(jnp.inf), n_slow=jnp.asarray(0),
         full=jnp.asarray(False),
         exact=jnp.asarray(opts.hessian == "exact"),
-        filter=empty_filter(Z0.dtype), theta0=f64(-1.0),
+        filter=empty_filter(Z0.dtype), theta0=f64(-1.0), ls_start=f64(1.0),
     )
 
 
@@ -638,7 +639,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         steps=s.steps + jnp.where(keep, 0, 1), outer=s.outer + do_outer.astype(s.outer.dtype),
         status=status, kkt_error=kkt0, max_defect=cmax, n_slow=n_slow,
         full=take & (j == 0) & (alpha == 1.0),
-        exact=exact, filter=s.filter, theta0=s.theta0,
+        exact=exact, filter=s.filter, theta0=s.theta0, ls_start=s.ls_start,
     )
 
 

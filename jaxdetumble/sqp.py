@@ -19,8 +19,13 @@ augmented Lagrangian whose multipliers change only between inner problems:
 - Line search: a filter on ``(theta, phi)``, ``theta = |c|_1``, ``phi`` the barrier objective,
   with IPOPT's switching condition and Armijo test on ``phi`` for small ``theta``; backtracking
   from the fraction-to-the-boundary length (the first trial alone, the shorter ones only where
-  it fails). The filter holds the last ``FILTER_SIZE`` entries and is cleared when ``beta``
-  falls. Multipliers move with the primal step length.
+  it fails); where all ``line_search_steps`` trials fail, the next steps (the same point, the
+  same direction) go on backtracking from the last trial's half, down to ``LS_MIN``, before the
+  damping ``delta`` is raised (x10) and the backtracking starts again from the full length: a
+  step damped at once after each failure cycled on a nearly degenerate optimum, the KKT error
+  between 1e-7 and 1e-3 for 500 steps (RESULTS.md, session 25). The filter holds the last
+  ``FILTER_SIZE`` entries and is cleared when ``beta`` falls. Multipliers move with the primal
+  step length.
 - Barrier: ``beta`` falls (``min(0.2 beta, beta^1.5)``, to ``beta_min``) once the barrier
   problem's KKT error, defects included, is at most ``sqp_barrier_tol_factor * beta`` (IPOPT's
   monotone rule, with a looser factor than IPOPT's 10: 100 by default).
@@ -52,6 +57,9 @@ _GAMMA = 1e-5  # filter margins gamma_theta = gamma_phi
 _ETA = 1e-4  # Armijo constant
 _S_THETA, _S_PHI = 1.1, 2.3  # switching-condition exponents
 _DELTA_FIRST, _DELTA_UP, _DELTA_DOWN = 1e-4, 8.0, 3.0  # inertia correction
+# The shortest first trial length (a fraction of the longest step) that a failed line search
+# goes on backtracking to in the next steps before it raises the damping (RESULTS.md, 25).
+LS_MIN = 1e-3
 INFEASIBLE_DEFECT = 1e-6  # max |c| (SI) above which a stall is reported INFEASIBLE
 # The objective curvature (scaled units, :func:`objective_curvature`) above which ``rho`` grows
 # with it: the default distribution's median 0.16, p99 4.2, max 60 (10,000 samples; paper
@@ -160,7 +168,7 @@ def step(nlp: NLP, opts, s):
     theta_max, theta_min = 1e4 * jnp.maximum(1.0, theta0), 1e-4 * jnp.maximum(1.0, theta0)
     phi = _objective(nlp, d.r, s.Z.z, s.T.z, beta)
     slope = jnp.vdot(fbZ, dZ) + fbT * dT
-    alphas = alpha_max * 0.5 ** jnp.arange(opts.line_search_steps, dtype=D.dtype)
+    alphas = alpha_max * s.ls_start * 0.5 ** jnp.arange(opts.line_search_steps, dtype=D.dtype)
     level = 1e-14 * (1.0 + jnp.abs(phi))
 
     def judge(a):
@@ -195,7 +203,13 @@ def step(nlp: NLP, opts, s):
     # Inertia correction: raised after a failed factorisation (or a failed line search).
     mu = jnp.where(ok, jnp.where(s.mu / _DELTA_DOWN < 1e-20, 0.0, s.mu / _DELTA_DOWN),
                    jnp.where(s.mu == 0, _DELTA_FIRST, _DELTA_UP * s.mu))
-    mu = jnp.where(ok & ~accept, jnp.maximum(10.0 * s.mu, 1e-8), mu)
+    # A failed line search: the next step (the same point and matrix) goes on backtracking from
+    # where this one stopped, down to LS_MIN; below it the damping is raised and it starts again.
+    shorter = s.ls_start * 0.5 ** opts.line_search_steps
+    go_on = ok & ~accept & (shorter >= LS_MIN)
+    mu = jnp.where(ok & ~accept & ~go_on, jnp.maximum(10.0 * s.mu, 1e-8), mu)
+    mu = jnp.where(go_on, s.mu, mu)
+    ls_start = jnp.where(go_on, shorter, 1.0)
     stalled = mu > opts.mu_max
     # Stalled far from feasibility: the linearised defects could not be reduced within the box.
     infeasible = stalled & (cmax > INFEASIBLE_DEFECT)
@@ -222,4 +236,5 @@ def step(nlp: NLP, opts, s):
         outer=s.outer + (upd & ~keep).astype(s.outer.dtype), status=status, kkt_error=kkt0,
         max_defect=cmax, full=take & (j == 0) & (alpha == 1.0),
         filter=jnp.where(keep, s.filter, filt), theta0=theta0,
+        ls_start=jnp.where(keep, s.ls_start, ls_start),
     )

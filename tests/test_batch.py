@@ -406,8 +406,13 @@ def test_fallback_in_a_batch(scenario, batch, singles):
 
 
 def test_default_chunk_fits_the_batch():
-    """The default chunk is at most the batch's next power of two (a multiple of the devices);
-    an explicit chunk_size is kept; a batch larger than the default keeps the default."""
+    """The default chunk is at most the batch's next power of two up to 1024, above it its next
+    multiple of 1024 (a multiple of the devices); an explicit chunk_size is kept; a batch larger
+    than the default keeps the default."""
+    from jaxdetumble.batch import _chunk_for
+
+    assert [_chunk_for(n) for n in (1, 6, 100, 1024, 1025, 10_000, 100_000)] == [
+        1, 8, 128, 1024, 2048, 10_240, 100_352]
     cpu = jax.devices("cpu")[:1]
     assert BatchSolver(nodes=N, devices=cpu, batch_size=6).chunk_size == 8
     assert BatchSolver(nodes=N, devices=cpu, schedule="queue", batch_size=100).chunk_size == 128

@@ -219,6 +219,33 @@ def test_slow_motions_solve_to_ipopt(variants, scale):
     assert bool(cpu.stats.fallback) and abs(float(cpu.cost) - ref.cost) <= 1e-9 * ref.cost, (float(cpu.cost), ref.cost)
 
 
+def test_failed_line_search_goes_on_backtracking(variants):
+    """Sample 13817 of the default distribution (seed 0), N = 50, the GPU's default options, with
+    the damping forced to 1e-4 before step 8 (where the H100's fused kernel found the matrix not
+    positive definite): its optimum is nearly degenerate, and with the damping raised at once
+    after each failed line search it cycled, the KKT error between 1e-7 and 1e-3 for 500 steps
+    (on the H100 unforced, and here forced). Backtracking on in the next steps, it converges."""
+    paper = variants["paper"]
+    sc = paper.replace(v0=jnp.array([-0.013112800388878734, -0.12691349392221088, -0.006684696980254847]),
+                       omega0=jnp.array([0.016496869541706136, -0.015532340534623256, -0.0038401700570014174]))
+    opts = jd.default_options("gpu", fallback=None)
+    nlp = _nlp.build_nlp(sc, "trapezoidal", 50)
+
+    @jax.jit
+    def forced(s):
+        def body(s):
+            return sqp.step(nlp, opts, s._replace(mu=jnp.where(s.steps == 7, 1e-4, s.mu)))
+        return jax.lax.while_loop(lambda s: s.status == int(jd.Status.RUNNING), body, s)
+
+    s = forced(_solver.init(nlp, *_nlp.initial_guess(nlp, sc), opts))
+    assert int(s.status) == int(jd.Status.CONVERGED) and int(s.steps) <= 100, (int(s.status), int(s.steps))
+    assert float(s.kkt_error) <= opts.kkt_tol and float(s.max_defect) <= opts.constraint_tol
+    ref = jd.solve(sc, nodes=50, options=opts)  # unforced: 17 steps on the CPU
+    assert bool(ref.converged)
+    cost = float(_nlp.objective_unnormalised(nlp, s.Z.z, s.T.z))
+    assert abs(cost - float(ref.cost)) <= 1e-8 * float(ref.cost), (cost, float(ref.cost))
+
+
 def test_infeasible_problem_is_reported(variants):
     """10 kg m/s of momentum cannot be removed with 0.01 N in 10 s."""
     paper = variants["paper"]
