@@ -6,7 +6,8 @@ ball ``|v0| <= 0.15 m/s`` and the angular velocity ``omega0`` (inertial frame) u
 scaled by a factor uniform in ``[1 - mass_spread, 1 + mass_spread]``; the principal moments of the
 nominal body inertia each scaled by a factor uniform in ``[1 - inertia_spread, 1 + inertia_spread]``
 (the largest then capped at the sum of the two others, so the moments stay those of a rigid
-body: positive, triangle inequality), about principal axes rotated by a uniform random rotation.
+body: positive, triangle inequality), about principal axes rotated by a uniform random rotation
+(``random_axes=False``: about the nominal principal axes).
 
 Reproducibility: sample ``i`` comes from ``jax.random.fold_in(jax.random.key(seed), i)`` alone,
 so it does not depend on ``n`` (the first 200 of a 10,000-sample study are the 200-sample study)
@@ -19,11 +20,13 @@ Shapes: initial states are ``(n, 12)`` in the state order ``[p, psi, v, psidot]`
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxdetumble.rotations import rate_matrix, rate_matrix_inv
 
@@ -116,17 +119,25 @@ def _random_rotation(key):
     ])
 
 
-@jax.jit
-def _target(keys, mass, inertia, mass_spread, inertia_spread):
-    moments0 = jnp.linalg.eigvalsh(0.5 * (inertia + inertia.T))
+@functools.partial(jax.jit, static_argnames="random_axes")
+def _target(keys, mass, inertia, mass_spread, inertia_spread, random_axes=True):
+    sym = 0.5 * (inertia + inertia.T)
+    # random axes: eigvalsh, as before random_axes existed (the same samples); else eigh's pairs
+    moments0, axes0 = (jnp.linalg.eigvalsh(sym), None) if random_axes else jnp.linalg.eigh(sym)
 
     def one(key):
         k_m, k_i, k_r = jax.random.split(key, 3)
         m = mass * jax.random.uniform(k_m, (), jnp.float64, 1 - mass_spread, 1 + mass_spread)
         f = jax.random.uniform(k_i, (3,), jnp.float64, 1 - inertia_spread, 1 + inertia_spread)
-        I = jnp.sort(moments0 * f)
-        I = I.at[2].set(jnp.minimum(I[2], I[0] + I[1]))  # triangle inequality I1 + I2 >= I3
-        R = _random_rotation(k_r)
+        if random_axes:
+            I = jnp.sort(moments0 * f)
+            I = I.at[2].set(jnp.minimum(I[2], I[0] + I[1]))  # triangle inequality I1 + I2 >= I3
+            R = _random_rotation(k_r)
+        else:  # each moment stays on its nominal axis; the largest capped the same way
+            I = moments0 * f
+            big = jnp.argmax(I)
+            I = I.at[big].set(jnp.minimum(I[big], jnp.sum(I) - I[big]))
+            R = axes0
         J = (R * I[None, :]) @ R.T
         return m, 0.5 * (J + J.T)
 
@@ -134,23 +145,29 @@ def _target(keys, mass, inertia, mass_spread, inertia_spread):
 
 
 def sample_target(scenario, n: int, seed: int = 0, mass_spread: float = MASS_SPREAD,
-                  inertia_spread: float = INERTIA_SPREAD):
-    """``(mass (n,), inertia (n, 3, 3))`` of the uncertain target (module docstring)."""
+                  inertia_spread: float = INERTIA_SPREAD, random_axes: bool = True):
+    """``(mass (n,), inertia (n, 3, 3))`` of the uncertain target (module docstring); with
+    ``random_axes=False`` the principal axes stay the nominal inertia's (so ``inertia_spread=0``
+    gives the nominal inertia, to rounding)."""
     _check_n(n)
     if not 0 <= mass_spread < 1 or not 0 <= inertia_spread < 1:
         raise ValueError(f"mass_spread={mass_spread!r} and inertia_spread={inertia_spread!r} "
                          "must lie in [0, 1) (the mass and moments must stay positive)")
+    if not isinstance(random_axes, (bool, np.bool_)):
+        raise ValueError(f"random_axes={random_axes!r} must be True or False")
     return _target(_sample_keys(seed, _TARGET, n), scenario.mass, scenario.inertia,
-                   jnp.float64(mass_spread), jnp.float64(inertia_spread))
+                   jnp.float64(mass_spread), jnp.float64(inertia_spread), bool(random_axes))
 
 
 def sample_scenarios(scenario, n: int, seed: int = 0, uncertainty: bool = True, *,
                      v_max: float = V_MAX, omega_max: float = OMEGA_MAX,
-                     mass_spread: float = MASS_SPREAD, inertia_spread: float = INERTIA_SPREAD):
+                     mass_spread: float = MASS_SPREAD, inertia_spread: float = INERTIA_SPREAD,
+                     random_axes: bool = True):
     """A batch of ``n`` scenarios (every leaf with a leading axis ``n``): ``scenario`` with the
     sampled ``v0``, ``omega0`` and, when ``uncertainty``, the sampled ``mass`` and ``inertia``.
 
-    The same ``seed`` gives the same ``v0``, ``omega0`` as :func:`sample_initial_states`.
+    The same ``seed`` gives the same ``v0``, ``omega0`` as :func:`sample_initial_states`;
+    ``random_axes=False`` keeps the nominal principal axes (:func:`sample_target`).
     Pass it to :func:`jaxdetumble.solve_batch` (no ``initial_states``).
     """
     v0, omega0 = sample_motion(n, seed, v_max, omega_max)
@@ -158,7 +175,7 @@ def sample_scenarios(scenario, n: int, seed: int = 0, uncertainty: bool = True, 
     fields = dict(v0=v0, omega0=omega0)
     if uncertainty:
         fields["mass"], fields["inertia"] = sample_target(scenario, n, seed, mass_spread,
-                                                          inertia_spread)
+                                                          inertia_spread, random_axes)
     # The batch's leaves have a leading axis, so it is rebuilt without per-scenario validation.
     leaves, treedef = jax.tree_util.tree_flatten_with_path(batch)
     names = [path[0].name for path, _ in leaves]

@@ -110,6 +110,11 @@ def test_samples_are_reproducible_and_prefix_stable(scenario):
     assert not np.allclose(a, np.asarray(sample_initial_states(scenario, 50, seed=8)))
 
 
+# an anisotropic inertia (moments 12, 20, 28 kg m^2) about axes rotated off the body frame
+_ROTATED_INERTIA = (lambda R: R @ np.diag([12.0, 20.0, 28.0]) @ R.T)(
+    np.linalg.qr(np.array([[1.0, 0.4, -0.3], [0.2, 1.0, 0.5], [-0.6, 0.1, 1.0]]))[0])
+
+
 def test_uncertain_targets_are_rigid_bodies(scenario):
     n = 500
     b = sample_scenarios(scenario, n, seed=3, uncertainty=True)
@@ -126,6 +131,22 @@ def test_uncertain_targets_are_rigid_bodies(scenario):
     assert np.abs(inertia[:, 0, 1]).max() > 0.1  # principal axes are rotated
     for i in range(5):  # every element passes the Scenario checks
         Scenario(**{f: getattr(_element(b, i), f) for f in SCENARIO_FIELDS}, name="x")
+    # nominal principal axes: the moments scaled on their own axes; no spread: the nominal inertia
+    anisotropic = scenario.replace(inertia=jnp.asarray(_ROTATED_INERTIA))
+    kept = sample_scenarios(anisotropic, n, seed=3, random_axes=False)
+    I0 = np.asarray(anisotropic.inertia)
+    w0, V0 = np.linalg.eigh(I0)
+    diag = np.einsum("ji,njk,kl->nil", V0, np.asarray(kept.inertia), V0)  # in the nominal axes
+    np.testing.assert_allclose(diag - np.einsum("nii->ni", diag)[:, :, None] * np.eye(3), 0, atol=1e-10)
+    f = np.einsum("nii->ni", diag) / w0
+    assert np.all((f >= 0.8 - 1e-12) & (f <= 1.2 + 1e-12)) and f.std() > 0.05
+    np.testing.assert_array_equal(np.asarray(kept.mass), m)  # the same mass draws
+    exact = sample_scenarios(anisotropic, 4, seed=3, inertia_spread=0.0, random_axes=False)
+    np.testing.assert_allclose(np.asarray(exact.inertia), np.broadcast_to(I0, (4, 3, 3)), rtol=0, atol=1e-12)
+    rotated = sample_scenarios(anisotropic, 4, seed=3, inertia_spread=0.0)
+    assert np.abs(np.asarray(rotated.inertia) - I0).max() > 1.0  # the default rotates the axes
+    with pytest.raises(ValueError, match="random_axes"):
+        sample_scenarios(scenario, 2, random_axes="no")
     with pytest.raises(ValueError, match="mass_spread"):
         sample_scenarios(scenario, 2, mass_spread=1.5)
     for kw, match in [(dict(seed=2**64 - 1), "seed=18446744073709551615"), (dict(seed=1.5), "seed=1.5"),
