@@ -82,6 +82,8 @@ def add_option_arguments(ap):
 
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                    help="any SolverOptions field (repeatable), as jaxdetumble solve --option")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 64])
     ap.add_argument("--schedules", nargs="+", default=["vmap", "map", "refill"])
     ap.add_argument("--device", default=None, help="cpu, gpu, ... (default: JAX's default backend)")
@@ -149,6 +151,8 @@ def _options(jaxdetumble, args):
     GPU the SQP with its GPU settings unless ``--algorithm`` or ``--hessian`` is given)."""
     import jax
 
+    from jaxdetumble.solver import options_from_strings
+
     platform = jax.local_devices(backend=args.device)[0].platform if args.device else None
     chosen = {k: v for k, v in (("algorithm", args.algorithm), ("hessian", args.hessian), ("linear_solver", args.linear_solver),
                                 ("kernel_warps", args.kernel_warps),
@@ -158,7 +162,7 @@ def _options(jaxdetumble, args):
                                 ("sqp_curvature_float32", True if args.sqp_curvature_float32 else None),
                                 ("line_search_steps", args.line_search_steps))
               if v is not None}
-    return jaxdetumble.default_options(platform, **chosen)
+    return options_from_strings(args.option, platform, **chosen)
 
 
 def step_cost(jax, jaxdetumble, scenario, x0, method, nodes, options, device, width=8):

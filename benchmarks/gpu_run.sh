@@ -75,6 +75,8 @@
 #   bash benchmarks/gpu_run.sh plain  no arguments at all: B = 100,000 in the default chunk with
 #                                     the default options, then the 100,000-sample study (4 min)
 #   bash benchmarks/gpu_run.sh plain10k B = 10,000 with no arguments, then with 8192 lanes (3 min)
+#   bash benchmarks/gpu_run.sh barrier B = 10,000 with no arguments and with
+#                                     --option sqp_barrier_tol_factor=300 (2.5 min)
 #   bash benchmarks/gpu_run.sh again  no arguments: B = 10,000 (default chunk), the same in the
 #                                     padded chunk of 16384, B = 100,000, then the 100,000-sample
 #                                     study (about 5.5 minutes)
@@ -190,6 +192,12 @@ if [ "$PART" = plain ]; then  # what a user gets with no arguments at all: B = 1
   echo "== montecarlo $(date -u +%T)" >> "$LOG"
   t0=$SECONDS; timeout 150 python3 -m jaxdetumble.cli montecarlo --n 100000 --out /tmp/mc100k --no-progress \
     >> "$LOG" 2>&1; echo "== montecarlo: rc $?, $((SECONDS - t0)) s" >> "$LOG"
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = barrier ]; then  # B = 10,000 with no arguments, then with the SQP's barrier
+  # tolerance factor 300 (about 2.5 minutes)
+  bt 100 q10k_factor100 queue --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  bt 100 q10k_factor300 queue --chunk-size 0 --repeats 1 --no-ceilings --no-flops --option sqp_barrier_tol_factor=300
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = again ]; then  # no arguments, after session 25's changes (the SQP's continued
