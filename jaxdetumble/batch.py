@@ -425,8 +425,8 @@ CHUNK_GRAIN = 1024  # default chunks above it are multiples of it (below: powers
 def _chunk_for(n):
     """The default chunk that holds ``n`` problems: the next power of two up to CHUNK_GRAIN, above
     it the next multiple of CHUNK_GRAIN (few compiled shapes, little padding: B = 10,000 runs in a
-    chunk of 10240, not 16384, whose 6384 padding problems each took a lane-step and a Solution;
-    H100: 8340 solved/s with 16384, RESULTS.md session 25)."""
+    chunk of 10240, not 16384, whose 6384 padding problems each take a lane-step, a preparation
+    and a Solution; the H100 in one call: 8563 against 8429 solved/s, RESULTS.md session 25)."""
     return _next_pow2(n) if n <= CHUNK_GRAIN else -(-n // CHUNK_GRAIN) * CHUNK_GRAIN
 
 
@@ -490,7 +490,8 @@ class BatchSolver:
 
     ``batch_size``: the number of problems it will solve, if known; the default chunk is then
     at most its next power of two up to 1024, above it its next multiple of 1024
-    (:func:`_chunk_for`: a batch on an accelerator does not run a chunk of padding). ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
+    (:func:`_chunk_for`: a batch on an accelerator does not run a chunk of padding).
+    ``solve(problems, ranges)`` yields ``(start, stop, BatchSolution)`` for each index range
     once all its problems are solved (ranges in order for "vmap" / "map" / "queue"; in order of
     completion for "refill"). ``compile_seconds`` maps each compiled program to its compile
     time; ``steps_executed`` counts the lane-steps computed (width x lock-steps, the queue's

@@ -200,7 +200,7 @@ def step(nlp: NLP, opts, s):
     entry = jnp.stack([(1 - _GAMMA) * theta, phi - _GAMMA * theta])
     filt = jnp.where(accept & ~f_type[j], filt.at[:, slot].set(entry), filt)
 
-    # Inertia correction: raised after a failed factorisation (or a failed line search).
+    # Inertia correction: raised after a failed factorisation (or a line search failed to LS_MIN).
     mu = jnp.where(ok, jnp.where(s.mu / _DELTA_DOWN < 1e-20, 0.0, s.mu / _DELTA_DOWN),
                    jnp.where(s.mu == 0, _DELTA_FIRST, _DELTA_UP * s.mu))
     # A failed line search: the next step (the same point and matrix) goes on backtracking from
