@@ -497,7 +497,16 @@ def _target_inertial(plan, scenario):
     if np.ptp(mass) > 0 or np.ptp(inertia, axis=0).max() > 0:
         raise ValueError("verify_batch: every plan of a batch must have the same target mass "
                          "and inertia (one model per call)")
-    return float(mass[0]), inertia[0]
+    m, J = float(mass[0]), inertia[0]
+    if not (np.isfinite(m) and m > 0):
+        raise ValueError(f"verify: the target's mass={m!r} must be finite and > 0")
+    moments = np.linalg.eigvalsh(0.5 * (J + J.T)) if np.all(np.isfinite(J)) else np.full(3, np.nan)
+    tol = 1e-9 * max(1.0, float(np.abs(J).max())) if np.all(np.isfinite(J)) else 0.0
+    if (not np.all(np.isfinite(moments)) or np.abs(J - J.T).max() > tol or moments[0] <= 0
+            or moments[0] + moments[1] < moments[2] - tol):
+        raise ValueError(f"verify: the target's inertia={J.tolist()!r} must be a finite, symmetric, "
+                         "positive definite rigid-body inertia (triangle inequality) for MuJoCo")
+    return m, J
 
 
 def _as_motion(plan, robot, batched: bool = False) -> ArmMotion:

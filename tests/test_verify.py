@@ -350,6 +350,16 @@ def test_input_validation(motions, scenario):
         verify_batch(motions[0])
     with pytest.raises(ValueError, match="steps_per_sample"):
         VerifyOptions(steps_per_sample=0)
+    # a duck-typed scenario with a bad target: named here, not left to MuJoCo's model compiler
+    from types import SimpleNamespace
+
+    good = np.asarray(scenario.inertia)
+    for mass, inertia, match in [(-1.0, good, "mass=-1.0"), (np.nan, good, "mass=nan"),
+                                 (100.0, np.diag([1.0, 1.0, 5.0]), "inertia="),
+                                 (100.0, np.diag([1.0, -1.0, 1.0]), "inertia="),
+                                 (100.0, good + np.triu(np.ones((3, 3)), 1), "inertia=")]:
+        with pytest.raises(ValueError, match=match):
+            verify(motions[0], scenario=SimpleNamespace(mass=mass, inertia=inertia))
 
 
 def test_plots_and_table(held_c, tmp_path):
