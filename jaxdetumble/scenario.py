@@ -342,6 +342,17 @@ def _check_inertia(inertia, fail):
         f"(no rigid body has them): inertia={_fmt(inertia[i])}"))
 
 
+def check_target(mass, inertia) -> None:
+    """The Scenario's checks of a target's ``mass`` and ``inertia`` alone (finite, mass > 0, a
+    rigid body's inertia: :func:`_check_inertia`), for callers that read them from something
+    that may not be a Scenario (:func:`jaxdetumble.verify.verify`). ValueError naming them."""
+    m = np.asarray(mass, np.float64).reshape(1)
+    J = np.asarray(inertia, np.float64).reshape(1, 3, 3)
+    if not (np.all(np.isfinite(m)) and np.all(np.isfinite(J))):
+        raise ValueError(f"mass={_fmt(m[0])} and inertia={_fmt(J[0])} must be finite")
+    _check_rows({"mass": m, "inertia": J}, batched=False)
+
+
 def _check_in_bounds(values, names, lo, hi, offset, note, fail):
     """``values`` (B, n) inside ``[lo, hi]`` (B, n): the state entries from ``offset`` on."""
     bad = (values < lo) | (values > hi)

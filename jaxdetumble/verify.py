@@ -85,6 +85,7 @@ from jaxdetumble.mjcf import ModelOptions
 from jaxdetumble.model_layout import Layout, layout, simulation_model, with_grasp
 from jaxdetumble.robot.arm_motion import ArmMotion, plan_arm_motion, plan_arm_motion_arrays, with_solve_status
 from jaxdetumble.robot.model import RobotModel, paper_robot
+from jaxdetumble.scenario import check_target
 from jaxdetumble.servo import Reference, command, interp_nodes, reference
 from jaxdetumble.status import describe_flags
 
@@ -498,14 +499,10 @@ def _target_inertial(plan, scenario):
         raise ValueError("verify_batch: every plan of a batch must have the same target mass "
                          "and inertia (one model per call)")
     m, J = float(mass[0]), inertia[0]
-    if not (np.isfinite(m) and m > 0):
-        raise ValueError(f"verify: the target's mass={m!r} must be finite and > 0")
-    moments = np.linalg.eigvalsh(0.5 * (J + J.T)) if np.all(np.isfinite(J)) else np.full(3, np.nan)
-    tol = 1e-9 * max(1.0, float(np.abs(J).max())) if np.all(np.isfinite(J)) else 0.0
-    if (not np.all(np.isfinite(moments)) or np.abs(J - J.T).max() > tol or moments[0] <= 0
-            or moments[0] + moments[1] < moments[2] - tol):
-        raise ValueError(f"verify: the target's inertia={J.tolist()!r} must be a finite, symmetric, "
-                         "positive definite rigid-body inertia (triangle inequality) for MuJoCo")
+    try:  # before MuJoCo builds the model (whose compiler would fail obscurely)
+        check_target(m, J)
+    except ValueError as e:
+        raise ValueError(f"verify: the target's {e}") from None
     return m, J
 
 
