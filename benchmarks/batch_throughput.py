@@ -56,6 +56,8 @@ H200_CEILINGS = {"float64 matmul TFLOP/s": 51.0, "memory TB/s": 4.3}  # /work/sh
 
 def add_option_arguments(ap):
     """The SolverOptions flags (read back by :func:`_options`); shared with queue_profile."""
+    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
+                    help="any SolverOptions field (repeatable), as jaxdetumble solve --option")
     ap.add_argument("--algorithm", default=None, choices=("augmented-lagrangian", "sqp"),
                     help="SolverOptions.algorithm (default: the device's, jaxdetumble.default_options)")
     ap.add_argument("--hessian", default=None, choices=("auto", "gauss-newton", "exact"),
@@ -82,8 +84,6 @@ def add_option_arguments(ap):
 
 def _parse(argv):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--option", action="append", default=[], metavar="NAME=VALUE",
-                    help="any SolverOptions field (repeatable), as jaxdetumble solve --option")
     ap.add_argument("--batch-sizes", type=int, nargs="+", default=[1, 8, 64])
     ap.add_argument("--schedules", nargs="+", default=["vmap", "map", "refill"])
     ap.add_argument("--device", default=None, help="cpu, gpu, ... (default: JAX's default backend)")
