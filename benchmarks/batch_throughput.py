@@ -104,6 +104,9 @@ def _parse(argv):
     ap.add_argument("--min-width", type=int, default=None,
                     help="refill and queue: narrowest compaction (default 1 on the CPU; width/32 "
                          "for refill, width/64 for queue elsewhere)")
+    ap.add_argument("--shrink", type=int, default=None,
+                    help="queue: each tail phase has 1/SHRINK of the last one's lanes (BatchSolver(shrink=...); "
+                         "default 2 on accelerators, 8 on the CPU)")
     ap.add_argument("--compilation-cache", default=None, metavar="DIR",
                     help="JAX's persistent compilation cache (compile times then drop)")
     ap.add_argument("--repeats", type=int, default=1, help="warm runs timed (0: cold minus compile)")
@@ -198,7 +201,8 @@ def bench_jax(jax, jaxdetumble, scenario, x0, schedule, B, args, devices, per_st
     solver = BatchSolver(args.method, args.nodes, _options(jaxdetumble, args),
                          schedule=schedule, chunk_size=chunk,
                          width=args.width, devices=devices, round_steps=args.round_steps,
-                         min_width=args.min_width, batch_size=B, host_tail=args.host_tail)
+                         min_width=args.min_width, batch_size=B, host_tail=args.host_tail,
+                         shrink=args.shrink)
     t0 = time.perf_counter()
     bs = solve_batch(scenario, x0[:B], args.method, args.nodes, solver.options, solver=solver)
     cold = time.perf_counter() - t0

@@ -5,7 +5,7 @@
 
 It replays :func:`jaxdetumble.batch._queue_chunk` lock-step by lock-step (lanes take the next
 problem when theirs finishes; once the queue is empty the running problems move to the next,
-narrower width of :func:`jaxdetumble.batch.queue_widths`) and charges each lock-step of width W
+narrower width of :func:`jaxdetumble.batch.queue_widths`, each ``1 / --shrink`` of the last) and charges each lock-step of width W
 ``overhead * (latency + per_problem * W)``. The defaults are the H200's figures of
 benchmarks/RESULTS.md (2026-12-15): ``step_profile`` measured 12 ms for a step of 1000 problems
 and 28 ms for 4000, and the queue without tail phases ran about 20 % slower per lock-step than a
@@ -30,12 +30,12 @@ def lock_steps(iterations, width, min_width=1, chunk=None):
     return queue_replay(iterations, width, min_width, chunk)[0]
 
 
-def queue_replay(iterations, width, min_width=1, chunk=None, host_tail=0):
+def queue_replay(iterations, width, min_width=1, chunk=None, host_tail=0, shrink=None):
     """``(widths, host)``: the width of every lock-step (as :func:`lock_steps`) and, with
-    ``host_tail`` (``BatchSolver(host_tail=...)``), for each chunk the steps its handed-off
+    ``host_tail`` (``BatchSolver(host_tail=...)``; ``shrink`` as ``BatchSolver(shrink=...)``), for each chunk the steps its handed-off
     problems still need (they leave the device once the queue is empty and at most
     ``host_tail`` run; in step calls, as ``rem`` counts them)."""
-    from jaxdetumble.batch import queue_phases, queue_widths
+    from jaxdetumble.batch import QUEUE_SHRINK_CPU, queue_phases, queue_widths
 
     iterations = np.asarray(iterations)
     chunk = chunk or len(iterations)
@@ -43,7 +43,7 @@ def queue_replay(iterations, width, min_width=1, chunk=None, host_tail=0):
     for start in range(0, len(iterations), chunk):
         need = iterations[start:start + chunk] + 1
         C = len(need)
-        widths = queue_phases(queue_widths(width, min_width), C, host_tail)
+        widths = queue_phases(queue_widths(width, min_width, shrink or QUEUE_SHRINK_CPU), C, host_tail)
         W = widths[0]
         rem = need[:W].copy()
         busy = np.ones(W, bool)
@@ -76,13 +76,17 @@ def main(argv=None):
     ap.add_argument("--latency-ms", type=float, default=6.7)
     ap.add_argument("--per-problem-us", type=float, default=5.3)
     ap.add_argument("--overhead", type=float, default=1.2)
+    ap.add_argument("--shrink", type=int, default=None,
+                    help="each tail phase 1/SHRINK of the last's lanes (default: an accelerator's, "
+                         "batch.QUEUE_SHRINK)")
     ap.add_argument("--host-tail", type=int, default=0,
                     help="BatchSolver(host_tail=...): stragglers finished on the host's CPU")
     ap.add_argument("--host-step-ms", type=float, default=1.5,
                     help="one problem's step on a host CPU core")
     ap.add_argument("--host-cores", type=int, default=16, help="the host's cores (the GPU machine: 16)")
     args = ap.parse_args(argv)
-    from jaxdetumble.batch import QUEUE_CHUNK_MAX, QUEUE_WIDTH_MAX
+    from jaxdetumble.batch import QUEUE_CHUNK_MAX, QUEUE_SHRINK, QUEUE_WIDTH_MAX
+    shrink = args.shrink or QUEUE_SHRINK
     if args.steps:
         it = np.load(args.steps)["gn_iterations"]
     else:
@@ -107,7 +111,7 @@ def main(argv=None):
         for chunk in sorted({min(B, c) for c in (4096, 10000, 16384, 32768, QUEUE_CHUNK_MAX)}):
             width = min(chunk // 4, QUEUE_WIDTH_MAX)  # BatchSolver's default width
             for min_width in (width, max(1, width // 64)):
-                w, host = queue_replay(its, width, min_width, chunk, args.host_tail)
+                w, host = queue_replay(its, width, min_width, chunk, args.host_tail, shrink)
                 # the stragglers in parallel, at most one a core
                 s = wall_seconds(w, **cost) + sum(
                     max(float(np.max(h, initial=0)), float(np.sum(h)) / args.host_cores)

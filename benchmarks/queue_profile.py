@@ -46,6 +46,8 @@ def _parse(argv):
     ap.add_argument("--batch-size", type=int, default=100000)
     ap.add_argument("--width", type=int, default=None, help="lanes (default: BatchSolver's)")
     ap.add_argument("--min-width", type=int, default=None, help="narrowest tail phase (default: BatchSolver's)")
+    ap.add_argument("--shrink", type=int, default=None,
+                    help="each tail phase 1/SHRINK of the last's lanes (default: BatchSolver's)")
     ap.add_argument("--device", default=None, help="cpu, gpu, ... (default: JAX's default backend)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--steps", type=int, default=10, help="solver steps a timed call")
@@ -83,7 +85,8 @@ def main(argv=None):
     sc = jd.load_scenario("paper")
     x0 = jd.sample_initial_states(sc, B, args.seed)
     solver = _batch.BatchSolver("trapezoidal", 50, opts, schedule="queue", chunk_size=B,
-                                width=args.width, min_width=args.min_width, devices=[device])
+                                width=args.width, min_width=args.min_width, devices=[device],
+                                shrink=args.shrink)
     problems = _batch.Problems(sc, x0)
     scen = solver._put(problems.rows(np.arange(B)))
     fn = solver.compiled_chunk(scen)
@@ -136,7 +139,7 @@ def main(argv=None):
     nbytes = sum(a.nbytes for a in jax.tree.leaves(bs.solution) if hasattr(a, "nbytes"))
 
     it = np.asarray(bs.stats.gn_iterations)
-    widths, _ = queue_replay(it, solver.width, solver.min_width, B)
+    widths, _ = queue_replay(it, solver.width, solver.min_width, B, shrink=solver.shrink)
     if int(widths.sum()) != solver.steps_executed:
         sys.exit(f"the replay's {int(widths.sum())} lane-steps differ from the queue's "
                  f"{solver.steps_executed}: queue_model no longer matches batch._queue_chunk")

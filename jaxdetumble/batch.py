@@ -39,13 +39,13 @@ cross-device synchronisation inside the solve). Across hosts, run one process pe
   device iterate in one ``while_loop`` over the device's part of the chunk; after every step a
   lane whose problem finished stores its final solver state and takes the next problem of the
   chunk (:func:`_queue_chunk`). No host round trips and one program; once the queue is empty the
-  running problems are compacted into ``width / 8``, ``/ 64``, ... lanes (down to
-  ``min_width``), so the tail of a chunk costs narrow steps; chunks should still be large
-  against the width. With ``host_tail`` > 0 (default 0), once at most that many problems run,
-  the device stops and the host's CPU finishes them, one thread a problem, from their solver
-  states (the same steps, on the CPU; worth it where a narrow device step costs more than a
-  CPU core's, e.g. with the scan solve on a GPU). The queue is the default schedule on
-  accelerators.
+  running problems are compacted into ``width / shrink``, ``/ shrink**2``, ... lanes (down to
+  ``min_width``; ``shrink`` 2 on accelerators, 8 on the CPU), so the tail of a chunk costs
+  narrow steps; chunks should still be large against the width. With ``host_tail`` > 0
+  (default 0), once at most that many problems run, the device stops and the host's CPU
+  finishes them, one thread a problem, from their solver states (the same steps, on the CPU;
+  worth it where a narrow device step costs more than a CPU core's, e.g. with the scan solve on
+  a GPU). The queue is the default schedule on accelerators.
 
 Compile time is measured separately (ahead-of-time ``lower().compile()``) and kept in
 :attr:`BatchSolver.compile_seconds`; compiled programs are cached per shape.
@@ -328,7 +328,15 @@ class _Queue(NamedTuple):
     lane_steps: jax.Array  # lanes x lock-steps computed (idle lanes included)
 
 
-def queue_widths(width, min_width, shrink=8):
+# The queue's tail phases: each 1 / shrink of the last one's lanes. Accelerators: 2 (H200,
+# B = 10,000: 9553 solved/s against 8902 with 8 in one call, the lock-steps of a draining queue
+# costing the width they run at; compile 106 s against 64: every phase is one more copy of the
+# step; benchmarks/RESULTS.md, session 26). The CPU: 8 (a lane-step costs about the same at any
+# width there, and a phase's compile about 30 s).
+QUEUE_SHRINK, QUEUE_SHRINK_CPU = 2, 8
+
+
+def queue_widths(width, min_width, shrink=QUEUE_SHRINK_CPU):
     """The lane counts of the queue's phases: ``width``, then ``width // shrink`` ... down to
     ``min_width`` (the tail of a chunk runs on fewer lanes once the queue is empty)."""
     widths = [width]
@@ -506,7 +514,7 @@ class BatchSolver:
                  width: int | None = None, devices: Sequence[jax.Device] | None = None,
                  round_steps: int = 10, min_width: int | None = None,
                  batch_size: int | None = None, host_tail: int | None = None,
-                 pinned_host: bool = True):
+                 pinned_host: bool = True, shrink: int | None = None):
         get_attitude(attitude)  # ValueError naming an unknown attitude
         self.devices = list(devices) if devices is not None else jax.local_devices()
         on_cpu = self.devices[0].platform == "cpu"
@@ -523,6 +531,8 @@ class BatchSolver:
                 raise ValueError(f"{name}={v!r} must be a positive integer")
         if host_tail is not None and (not isinstance(host_tail, int) or host_tail < 0):
             raise ValueError(f"host_tail={host_tail!r} must be a non-negative integer")
+        if shrink is not None and (not isinstance(shrink, int) or isinstance(shrink, bool) or shrink < 2):
+            raise ValueError(f"shrink={shrink!r} must be an integer of at least 2")
         if not isinstance(pinned_host, bool):
             raise ValueError(f"pinned_host={pinned_host!r} must be True or False")
         self.pinned_host = pinned_host
@@ -560,9 +570,11 @@ class BatchSolver:
         # Narrower than this, a refill round costs an accelerator about as much (latency bound)
         # and every width is one more compile; on the CPU a lane-step's cost varies by at most
         # ~30 % with the width (benchmarks/RESULTS.md).
-        # The queue's tail phases (width / 8, / 64, ...; benchmarks/RESULTS.md, 2026-12-15: on the
-        # H200 the tail of 10,000 problems on 2500 lanes was 82 % of the lane-steps).
+        # The queue's tail phases (width / shrink, / shrink**2, ...; benchmarks/RESULTS.md,
+        # 2026-12-15: on the H200 the tail of 10,000 problems on 2500 lanes was 82 % of the
+        # lane-steps; QUEUE_SHRINK).
         self.min_width = min_width or (1 if on_cpu else max(1, self.width // (64 if schedule == "queue" else 32)))
+        self.shrink = shrink or (QUEUE_SHRINK_CPU if on_cpu else QUEUE_SHRINK)
         # The queue's last stragglers on the host's CPU cores (opt-in): one problem's step on a
         # CPU core takes about 1.5 ms, a narrow step on the H100 7.4 ms with the scan solve but
         # 1.3 ms with the fused kernel, the GPU's default (benchmarks/RESULTS.md, session 11;
@@ -581,7 +593,7 @@ class BatchSolver:
         self._fallback = None  # the fallback's BatchSolver, built at its first use
         self._used = {}  # program label -> compiled, for memory_analysis
         self._settings = (method, nodes, self.options, attitude, schedule, self.width, round_steps,
-                          self.min_width, tuple(self.devices), host_tail)
+                          self.min_width, tuple(self.devices), host_tail, self.shrink)
         self._sharded = NamedSharding(self.mesh, PartitionSpec(_AXIS))
 
     # -- compilation ------------------------------------------------------------------------
@@ -626,7 +638,7 @@ class BatchSolver:
         m, n, o, a, w = self.method, self.nodes, self.options, self.attitude, self.width
         one = lambda s: _solve_one(s, m, n, o, a)  # noqa: E731
         if self.schedule == "queue":
-            widths = queue_widths(w, self.min_width)
+            widths = queue_widths(w, self.min_width, self.shrink)
             h = self.host_tail
             return self._per_device(lambda s: _queue_chunk(s, m, n, o, a, widths, h))
         if self.schedule == "vmap":
@@ -893,14 +905,16 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
                 schedule: str | None = None, chunk_size: int | None = None,
                 width: int | None = None, devices: Sequence[jax.Device] | None = None,
                 round_steps: int = 10, min_width: int | None = None, progress: bool = False,
-                solver: BatchSolver | None = None, host_tail: int | None = None) -> BatchSolution:
+                solver: BatchSolver | None = None, host_tail: int | None = None,
+                shrink: int | None = None) -> BatchSolution:
     """Solve one detumbling problem per element; see the module docstring.
 
     ``initial_states`` (B, 12) ``[p, psi, v, psidot]`` (optional for a batched ``scenario``);
     ``method``, ``nodes``, ``options``, ``attitude`` as for :func:`jaxdetumble.solve` (the
     initial states are z-y-x Euler angles and rates in either attitude form); ``schedule``,
-    ``chunk_size``, ``width``, ``devices``, ``round_steps``, ``min_width``, ``host_tail`` choose
-    how the batch runs (module docstring; default schedule "map" on the CPU, "queue" elsewhere);
+    ``chunk_size``, ``width``, ``devices``, ``round_steps``, ``min_width``, ``host_tail``,
+    ``shrink`` choose how the batch runs (module docstring; default schedule "map" on the CPU,
+    "queue" elsewhere);
     ``progress`` shows a progress bar; ``solver`` reuses a :class:`BatchSolver` instead of the
     execution arguments.
     """
@@ -912,7 +926,7 @@ def solve_batch(scenario, initial_states=None, method: str = "trapezoidal", node
         solver = BatchSolver(method, nodes, options, attitude=attitude, schedule=schedule,
                              chunk_size=chunk_size, width=width, devices=devices,
                              round_steps=round_steps, min_width=min_width,
-                             batch_size=problems.size, host_tail=host_tail)
+                             batch_size=problems.size, host_tail=host_tail, shrink=shrink)
     elif ((solver.method, solver.nodes, solver.options, solver.options.fallback, solver.attitude)
           != (method, nodes, opts := options or _solver.default_options(solver.devices[0].platform),
               opts.fallback, attitude)):

@@ -263,6 +263,11 @@ def test_queue_tail_compaction(batch, singles):
     padded = np.r_[iters, 0, 0]
     for min_width in (1, 8):
         assert lock_steps(padded, 8, min_width).sum() == runs[min_width], (min_width, runs)
+    # phases narrowing by 2 (8, 4, 2, 1 lanes): the same solutions in fewer lane-steps
+    assert queue_widths(8, 1, shrink=2) == (8, 4, 2, 1)
+    solver = BatchSolver(nodes=N, schedule="queue", chunk_size=8, width=8, min_width=1, shrink=2)
+    _assert_same(solve_batch(batch, nodes=N, solver=solver), singles, "queue, shrink 2")
+    assert solver.steps_executed == queue_replay(padded, 8, 1, shrink=2)[0].sum() < runs[1], runs
 
 
 def test_queue_host_tail(batch, singles):
@@ -363,6 +368,9 @@ def test_bad_inputs_raise(scenario, batch):
         BatchSolver(nodes=N, schedule="fast")
     with pytest.raises(ValueError, match="batch_size=0"):
         BatchSolver(nodes=N, batch_size=0)
+    for bad in (1, 2.0, True):
+        with pytest.raises(ValueError, match=f"shrink={bad!r}"):
+            BatchSolver(nodes=N, shrink=bad)
     with pytest.raises(ValueError, match="nodes"):
         solve_batch(scenario, np.asarray(sample_initial_states(scenario, 2)), nodes=1)
     with pytest.raises(ValueError, match="leading batch size"):
