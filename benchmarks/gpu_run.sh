@@ -77,6 +77,14 @@
 #   bash benchmarks/gpu_run.sh plain10k B = 10,000 with no arguments, then with 8192 lanes (3 min)
 #   bash benchmarks/gpu_run.sh barrier B = 10,000 with no arguments and with
 #                                     --option sqp_barrier_tol_factor=300 (2.5 min)
+#   bash benchmarks/gpu_run.sh tail   B = 10,000 with no arguments and with the queue's tail
+#                                     phases narrowing by 4 and 2 (--shrink; 2 down to 1 lane)
+#   bash benchmarks/gpu_run.sh tail2  B = 10,000 with no arguments and with --shrink 2 on 2048
+#                                     lanes, B = 100,000 with --shrink 2, B = 10,000 with
+#                                     --shrink 2 without XLA's autotuning (about 9 minutes)
+#   bash benchmarks/gpu_run.sh refine B = 10,000 with --shrink 8, the default (2) and with
+#                                     --option kernel_refine_below=1e-3, then B = 100,000 with
+#                                     the latter (about 9.5 minutes)
 #   bash benchmarks/gpu_run.sh again  no arguments: B = 10,000 (default chunk), the same in the
 #                                     padded chunk of 16384, B = 100,000, then the 100,000-sample
 #                                     study (about 5.5 minutes)
@@ -198,6 +206,33 @@ if [ "$PART" = barrier ]; then  # B = 10,000 with no arguments, then with the SQ
   # tolerance factor 300 (about 2.5 minutes)
   bt 100 q10k_factor100 queue --chunk-size 0 --repeats 1 --no-ceilings --no-flops
   bt 100 q10k_factor300 queue --chunk-size 0 --repeats 1 --no-ceilings --no-flops --option sqp_barrier_tol_factor=300
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = tail ]; then  # B = 10,000 with no arguments, then the queue's tail phases
+  # narrowing by 4 and by 2 (BatchSolver(shrink=...)), and by 2 down to one lane (about 5 min)
+  bt 100 q10k_shrink8 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops
+  bt 120 q10k_shrink4 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --shrink 4
+  bt 150 q10k_shrink2 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --shrink 2
+  bt 150 q10k_shrink2_min1 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --shrink 2 --min-width 1
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = tail2 ]; then  # B = 10,000 with no arguments, then the tail phases narrowing by
+  # 2 (--shrink 2) on 2048 lanes, B = 100,000 with --shrink 2, then B = 10,000 with --shrink 2
+  # without XLA's autotuning (about 9 minutes)
+  bt 100 q10k_shrink8 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops
+  bt 150 q10k_shrink2_w2048 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --shrink 2 --width 2048
+  bt 170 q100k_shrink2 queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops --shrink 2
+  XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=0" \
+    bt 150 q10k_shrink2_noautotune queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --shrink 2
+  ls -la "$OUT"; exit 0
+fi
+if [ "$PART" = refine ]; then  # B = 10,000: the tail phases narrowing by 8 (before session 26),
+  # by 2 (the default since), and by 2 with the fused kernel's refinement near the solution
+  # (--option kernel_refine_below=1e-3), then B = 100,000 with the latter (about 9.5 minutes)
+  bt 90 q10k_shrink8 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --shrink 8
+  bt 130 q10k_shrink2 queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops
+  bt 130 q10k_shrink2_refine queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --option kernel_refine_below=1e-3
+  bt 190 q100k_shrink2_refine queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops --option kernel_refine_below=1e-3
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = again ]; then  # no arguments, after session 25's changes (the SQP's continued

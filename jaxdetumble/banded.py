@@ -219,15 +219,17 @@ class LeastSquares:
         return D, gram(self.A, self.B)
 
 
-def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None):
+def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None, refine=None):
     """:func:`solve_many` for a :class:`LeastSquares` matrix: with ``"fused"`` (``"auto"`` on a
     GPU) the kernel forms the blocks in registers from J's rows
     (:func:`jaxdetumble.banded_kernel.kernel_least_squares_solve`), else the blocks are formed
-    (:meth:`LeastSquares.blocks`) and solved by ``method``."""
+    (:meth:`LeastSquares.blocks`) and solved by ``method``. ``refine`` as for
+    :func:`solve_many`."""
     if resolve_method(method) == "fused":
         from jaxdetumble.banded_kernel import fused_solver
 
-        return fused_solver(kernel, least_squares=True)(H.G, H.A, H.B, H.d, R)
+        flag = () if refine is None else (refine,)
+        return fused_solver(kernel, least_squares=True, flagged=bool(flag))(H.G, H.A, H.B, H.d, R, *flag)
     return solve_many(*H.blocks(), R, method, kernel)
 
 
@@ -241,7 +243,7 @@ def resolve_method(method):
     return method
 
 
-def solve_many(D, O, R, method="scan", kernel=None):
+def solve_many(D, O, R, method="scan", kernel=None, refine=None):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
     cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
     vector-lane axis (``"lanes"``: :func:`lane_solve`), or the same as one fused GPU kernel
@@ -249,7 +251,9 @@ def solve_many(D, O, R, method="scan", kernel=None):
     ``"auto"``: ``"fused"`` where a GPU is JAX's default backend, else ``"scan"`` (H100,
     2026-12-15: the fused kernel's step for one problem 1.28 against 7.41 ms, the B = 10,000
     queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``kernel``: the fused kernel's
-    variant (``banded_kernel.KernelOptions``; None: the defaults)."""
+    variant (``banded_kernel.KernelOptions``; None: the defaults); ``refine``: a boolean scalar
+    (per problem under ``vmap``), whether the fused kernel takes its step of iterative
+    refinement for this solve (the other methods are as accurate without it and ignore it)."""
     method = resolve_method(method)
     if method == "cyclic":
         return cyclic_solve(D, O, R)
@@ -258,17 +262,18 @@ def solve_many(D, O, R, method="scan", kernel=None):
     if method == "fused":
         from jaxdetumble.banded_kernel import fused_solver
 
-        return fused_solver(kernel)(D, O, R)
+        flag = () if refine is None else (refine,)
+        return fused_solver(kernel, flagged=bool(flag))(D, O, R, *flag)
     return cho_solve(cholesky(D, O), R)
 
 
-def bordered_solve(D, O, e, c, r, r_g, method="scan", kernel=None):
+def bordered_solve(D, O, e, c, r, r_g, method="scan", kernel=None, refine=None):
     """Solve [[H, e], [e^T, c]] [x; x_g] = [r; r_g] by a Schur complement on the scalar x_g.
 
     ``e``: (n, b) border, ``c``: corner scalar; ``D`` may be a :class:`LeastSquares` matrix
     (``O`` None). Returns (x (n, b), x_g scalar, ok flag).
     """
-    both = _solve_many(D, O, jnp.stack([r, e], axis=-1), method, kernel)
+    both = _solve_many(D, O, jnp.stack([r, e], axis=-1), method, kernel, refine)
     y, z = both[..., 0], both[..., 1]
     schur = c - jnp.vdot(e, z)
     x_g = (r_g - jnp.vdot(e, y)) / schur
@@ -277,10 +282,10 @@ def bordered_solve(D, O, e, c, r, r_g, method="scan", kernel=None):
     return x, x_g, ok
 
 
-def solve(D, O, r, method="scan", kernel=None):
+def solve(D, O, r, method="scan", kernel=None, refine=None):
     """Solve H x = r; returns (x, ok) with ok False where the factorisation failed (``D`` may
-    be a :class:`LeastSquares` matrix, ``O`` None)."""
-    x = _solve_many(D, O, r[..., None], method, kernel)[..., 0]
+    be a :class:`LeastSquares` matrix, ``O`` None; ``refine`` as for :func:`solve_many`)."""
+    x = _solve_many(D, O, r[..., None], method, kernel, refine)[..., 0]
     return x, jnp.all(jnp.isfinite(x))
 
 

@@ -63,8 +63,10 @@ WARPS = (1, 2, 4, 8)
 # The step of iterative refinement, off: the inverse factors alone leave a backward error of
 # ~2e-14 on the solver's badly conditioned normal matrix (with the refinement, the scan's
 # 4e-16), plenty for a Newton direction; the refinement costs a fifth of the solve (H100,
-# B = 4000, 2 warps: 2.37 against 1.93 us a problem) and the B = 10,000 queue took the same
-# steps with and without it (session 15).
+# B = 4000, 2 warps: 2.37 against 1.93 us a problem) and the augmented Lagrangian's B = 10,000
+# queue took the same steps with and without it (session 15). The SQP's last steps do need it
+# (session 26): ``kernel_solve(..., flag=)`` refines the flagged problems only
+# (SolverOptions.kernel_refine_below).
 REFINE = False
 
 
@@ -209,7 +211,7 @@ class _LeastSquaresBlocks:
         return _matvec(F, Jx, trans=True) + self._d(k)[:, None] * x
 
 
-def _kernel(*refs, n, b, source, refine, barrier, interpret):
+def _kernel(*refs, n, b, source, refine, flagged, barrier, interpret):
     """One problem. In: the blocks (their refs first, read by ``source``, :class:`_StoredBlocks`
     or :class:`_LeastSquaresBlocks`), then R (1, n, b, m); out: X (1, n, b, m),
     Y (1, n, b, m) (the forward recursion's y), W (1, n, b, b) (``W_k = L_k^-1``) and
@@ -219,8 +221,13 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
     ``barrier()`` separates the passes: each reads global memory that the one before wrote,
     and a thread may read an entry another thread of the program wrote (Triton lays out a
     stored and a loaded tile differently), which the GPU makes visible only after a barrier
-    (without them the H200 gave wrong solutions at 4 and 8 warps; benchmarks/RESULTS.md)."""
+    (without them the H200 gave wrong solutions at 4 and 8 warps; benchmarks/RESULTS.md).
+
+    ``flagged``: the last input is a (1, 1) flag, and the step of iterative refinement runs
+    where it is positive (a branch taken by the whole program)."""
     *block_refs, R_ref, X_ref, Y_ref, W_ref, M_ref = refs
+    if flagged:
+        *block_refs, R_ref, flag_ref = block_refs + [R_ref]
     P, m, dtype = TILE, R_ref.shape[-1], R_ref.dtype
     mp = _columns(m)
     block, vec = (P, P), (P, mp)
@@ -270,45 +277,53 @@ def _kernel(*refs, n, b, source, refine, barrier, interpret):
         lax.fori_loop(0, n, body, jnp.zeros(vec, dtype))
 
     backward(False)
-    if not refine:
+    if not (refine or flagged):
         return
-    barrier()  # X written; the refinement reads its neighbours
 
     # One step of iterative refinement, with the factors in hand: the inverse factors cost
     # about 50 times the scan's backward error; the residual's solve removes it.
-    def refine(k, y_prev):  # y_k of the residual r_k - (H x)_k
+    def residual(k, y_prev):  # y_k of the residual r_k - (H x)_k
         x_at = lambda i: load_v(X_ref, jnp.clip(i, 0, n - 1), (i >= 0) & (i < n))
         y = _matvec(load(W_ref, k), load_v(R_ref, k) - src.matvec(k, x_at) - _matvec(load(M_ref, k), y_prev))
         store(Y_ref, k, y)
         return y
 
-    lax.fori_loop(0, n, refine, jnp.zeros(vec, dtype))
-    barrier()  # the residual's Y written; the second backward pass reads it
-    backward(True)
+    def refinement():
+        barrier()  # X written; the refinement reads its neighbours
+        lax.fori_loop(0, n, residual, jnp.zeros(vec, dtype))
+        barrier()  # the residual's Y written; the second backward pass reads it
+        backward(True)
+
+    if refine:
+        refinement()
+    else:
+        lax.cond(flag_ref[0, 0] > 0, refinement, lambda: None)
 
 
-def kernel_solve(D, O, R, interpret=None, options=KernelOptions()):
+def kernel_solve(D, O, R, interpret=None, options=KernelOptions(), flag=None):
     """Solve H X = R for a batch: D (B, n, b, b), O (B, n - 1, b, b), R (B, n, b, m) -> X.
 
     ``interpret=None`` (the default): the Triton kernel where the computation runs on an NVIDIA
     GPU, the scan solve of :mod:`jaxdetumble.banded` elsewhere (chosen when lowering, by
     ``lax.platform_dependent``) and for blocks larger than ``TILE``; ``True``: the kernel in
     Pallas's interpreter (tests); ``False``: the Triton kernel. ``options``: the variant
-    (:class:`KernelOptions`)."""
+    (:class:`KernelOptions`). ``flag`` (B,): where given (and ``options.refine`` is off), the
+    step of iterative refinement runs for the problems whose flag is true, and only for them
+    (one program a problem: the others skip it)."""
     b = D.shape[-1]
 
     def prepare(D, O, R):  # n = 1: one zero coupling block, so that O has a block to point at
         return D, (O if O.shape[1] else jnp.zeros(D.shape[:1] + (1, b, b), D.dtype)), R
 
     return _dispatch(_StoredBlocks, prepare, (D, O, R), interpret, options, fits=b <= TILE,
-                     default=_scan_solve)
+                     default=_scan_solve, flag=flag)
 
 
-def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOptions()):
+def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOptions(), flag=None):
     """Solve ``(J^T J + diag(d)) X = R`` for a batch of :class:`jaxdetumble.banded.LeastSquares`
     matrices (G (Bt, n, g, b), A and B (Bt, n - 1, c, b), d (Bt, n, b), R (Bt, n, b, m)), the
     blocks formed inside the kernel (:class:`_LeastSquaresBlocks`), never in global memory.
-    ``interpret`` and ``options`` as for :func:`kernel_solve`; where the kernel does not run
+    ``interpret``, ``options`` and ``flag`` as for :func:`kernel_solve`; where the kernel does not run
     (or J's rows do not fit a tile, g + 2 c > TILE) the blocks are formed and solved by the
     scan."""
     g, b, c = G.shape[-2], G.shape[-1], A.shape[-2]
@@ -323,23 +338,31 @@ def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOpti
         return _scan_solve(*jax.vmap(lambda *f: LeastSquares(*f).blocks())(G, A, B, d), R)
 
     return _dispatch(functools.partial(_LeastSquaresBlocks, g=g, c=c), prepare, (G, A, B, d, R),
-                     interpret, options, fits=(b <= TILE) & (g + 2 * c <= TILE), default=default)
+                     interpret, options, fits=(b <= TILE) & (g + 2 * c <= TILE), default=default,
+                     flag=flag)
 
 
-def _dispatch(source, prepare, args, interpret, options, *, fits, default):
+def _dispatch(source, prepare, args, interpret, options, *, fits, default, flag=None):
     """``default(*args)`` where the kernel does not run, else the kernel with the block
-    ``source`` on ``prepare(*args)`` (the arrays its refs see)."""
+    ``source`` on ``prepare(*args)`` (the arrays its refs see) and the refinement ``flag``
+    (None: none; the default solve is accurate without it)."""
     if not fits or args[-1].shape[-1] > TILE:
         return default(*args)
+    flagged = flag is not None and not options.refine
+    extra = (flag,) if flagged else ()
 
-    def kernel(*args):
-        return _pallas_solve(source, *prepare(*args), interpret=bool(interpret), options=options)
+    def kernel(*a):
+        a, f = (a[:-1], a[-1]) if flagged else (a, None)
+        return _pallas_solve(source, *prepare(*a), interpret=bool(interpret), options=options, flag=f)
+
+    def fallback(*a):
+        return default(*(a[:-1] if flagged else a))
 
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
             return default(*args)
-        return lax.platform_dependent(*args, cuda=kernel, default=default)
-    return kernel(*args)
+        return lax.platform_dependent(*args, *extra, cuda=kernel, default=fallback)
+    return kernel(*args, *extra)
 
 
 def _scan_solve(D, O, R):
@@ -348,13 +371,15 @@ def _scan_solve(D, O, R):
     return jax.vmap(solve_many)(D, O, R)
 
 
-def _pallas_solve(source, *args, interpret, options):
+def _pallas_solve(source, *args, interpret, options, flag=None):
     """The kernel over the batch, one program a problem, the arrays as they are (the kernel
-    pads the blocks in registers)."""
+    pads the blocks in registers); ``flag`` (B,): the problems to refine."""
     from jax.experimental import pallas as pl
 
     R = args[-1]
     B, n, b, m = R.shape
+    if flag is not None:
+        args = args + (jnp.reshape(flag, (B, 1)).astype(R.dtype),)
     spec = lambda a: pl.BlockSpec((1,) + a[1:], lambda g: (g,) + (0,) * (len(a) - 1))
     out = lambda *shape: jax.ShapeDtypeStruct((B,) + shape, R.dtype)
     kwargs, barrier = {}, lambda: None  # the interpreter runs a program sequentially
@@ -365,8 +390,8 @@ def _pallas_solve(source, *args, interpret, options):
         barrier = plt.debug_barrier  # __syncthreads: the program's threads see each other's stores
     shapes = ((n, b, m), (n, b, m), (n, b, b), (n + 1, b, b))
     X, _, _, _ = pl.pallas_call(
-        functools.partial(_kernel, n=n, b=b, source=source, refine=options.refine, barrier=barrier,
-                          interpret=interpret),
+        functools.partial(_kernel, n=n, b=b, source=source, refine=options.refine,
+                          flagged=flag is not None, barrier=barrier, interpret=interpret),
         out_shape=tuple(out(*s) for s in shapes),
         grid=(B,),
         in_specs=[spec(a.shape) for a in args],
@@ -376,22 +401,25 @@ def _pallas_solve(source, *args, interpret, options):
     return X
 
 
-def fused_solver(options=None, least_squares=False):
+def fused_solver(options=None, least_squares=False, flagged=False):
     """``"fused"``: ``solve(D, O, R)``, H X = R (D (n, b, b), O (n - 1, b, b), R (n, b, m)) by
     the fused kernel in the variant ``options`` (:class:`KernelOptions`; None: the defaults);
     ``least_squares``: ``solve(G, A, B, d, R)`` for ``H = J^T J + diag(d)``
-    (:func:`kernel_least_squares_solve`). Under ``vmap`` one program a problem (one problem
+    (:func:`kernel_least_squares_solve`); ``flagged``: one more argument, a boolean scalar,
+    whether to refine this problem's solve (:func:`kernel_solve`'s ``flag``). Under ``vmap`` one program a problem (one problem
     alone is a batch of one). (H200, session 12, B = 4000: the solve 4.54 us a problem with 2
     warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
-    return _fused_solver(KernelOptions() if options is None else options, bool(least_squares))
+    return _fused_solver(KernelOptions() if options is None else options, bool(least_squares),
+                         bool(flagged))
 
 
 @functools.cache
-def _fused_solver(options, least_squares):
+def _fused_solver(options, least_squares, flagged):
     """One solve function per variant (so that jit caches see the same function)."""
 
     def batched(*args):  # looked up when traced (tests put the interpreter in)
-        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, options=options)
+        args, flag = (args[:-1], args[-1]) if flagged else (args, None)
+        return (kernel_least_squares_solve if least_squares else kernel_solve)(*args, options=options, flag=flag)
 
     @jax.custom_batching.custom_vmap
     def solve(*args):

@@ -135,6 +135,12 @@ class SolverOptions:
     # NUM_WARPS (1) and REFINE (off).
     kernel_warps: int = banded_kernel.NUM_WARPS
     kernel_refine: bool = banded_kernel.REFINE
+    # algorithm="sqp" on the fused kernel: the step of iterative refinement for the problems
+    # whose KKT error is at most this (0: none; kernel_refine: every one). Without it the kernel's
+    # inverse factors (backward error ~50 times the scan's) stop the last steps' fast convergence:
+    # on the H200 the B = 10,000 queue took 14.48 steps a problem against 12.96 with the scan on
+    # the CPU and 13.23 with the refinement always on (benchmarks/RESULTS.md, session 26).
+    kernel_refine_below: float = 0.0
     # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
     # registers (banded.LeastSquares), so they never pass through global memory (False: the
     # blocks are formed by XLA and stored, as for the exact Hessian).
@@ -191,6 +197,9 @@ class SolverOptions:
         for name in ("kernel_refine", "kernel_least_squares", "sqp_written_out", "sqp_curvature_float32"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
+        if (isinstance(self.kernel_refine_below, bool) or not isinstance(self.kernel_refine_below, numbers.Real)
+                or not self.kernel_refine_below >= 0):
+            raise ValueError(f"kernel_refine_below={self.kernel_refine_below!r} must be a number >= 0")
         if not (isinstance(self.line_search_steps, int) and not isinstance(self.line_search_steps, bool)
                 and self.line_search_steps >= 1):
             raise ValueError(f"line_search_steps={self.line_search_steps!r} must be a positive integer")
@@ -465,17 +474,18 @@ def _barrier_gradient_T(T: Box, g, lo, hi, beta):
     return g - beta / (T.z - lo) + beta / (hi - T.z)
 
 
-def _newton_solve(nlp: NLP, opts, s, Dm, Om, e, cTT, free, bgZ, gT, beta):
+def _newton_solve(nlp: NLP, opts, s, Dm, Om, e, cTT, free, bgZ, gT, beta, refine=None):
     """The damped primal-dual Newton step of the barrier problem (bordered by T when it is free),
     zero where the factorisation failed: ``(dZ, dT, ok, bgT, sigma_T)`` with T's barrier
-    gradient and Sigma parts (zeros and None for a fixed T)."""
+    gradient and Sigma parts (zeros and None for a fixed T). ``refine``: whether the fused
+    kernel refines this solve (``banded.solve_many``)."""
     if nlp.free_time:
         sig_T = (s.T.zl / (s.T.z - nlp.T_lower), s.T.zu / (nlp.T_upper - s.T.z))
         bgT = _barrier_gradient_T(s.T, gT, nlp.T_lower, nlp.T_upper, beta)
         dZ, dT, ok = banded.bordered_solve(Dm, Om, e * free, cTT + sig_T[0] + sig_T[1] + s.mu, -bgZ, -bgT,
-                                           opts.linear_solver, opts.kernel)
+                                           opts.linear_solver, opts.kernel, refine)
     else:
-        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel)
+        dZ, ok = banded.solve(Dm, Om, -bgZ, opts.linear_solver, opts.kernel, refine)
         dT, bgT, sig_T = jnp.zeros_like(s.T.z), jnp.zeros_like(s.T.z), None
     return jnp.where(ok, dZ, 0.0), jnp.where(ok, dT, 0.0), ok, bgT, sig_T
 

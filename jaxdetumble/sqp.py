@@ -154,7 +154,9 @@ def step(nlp: NLP, opts, s):
     Dm, Om = S._masked_blocks(D, O, sig_Z[0] + sig_Z[1] + s.mu * free + fixed, free)
     aZ, aT = S._gradient(nlp, d, s.lam, rho)
     bgZ = S._barrier_gradient(s.Z, aZ, lZ, uZ, beta)
-    dZ, dT, ok, _, sig_T = S._newton_solve(nlp, opts, s, Dm, Om, e, cTT, free, bgZ, aT, beta)
+    # The fused kernel's refinement near the solution only (SolverOptions.kernel_refine_below).
+    refine = kkt0 <= opts.kernel_refine_below if opts.kernel_refine_below > 0 else None
+    dZ, dT, ok, _, sig_T = S._newton_solve(nlp, opts, s, Dm, Om, e, cTT, free, bgZ, aT, beta, refine)
     fZ, fT = S._gradient(nlp, d, zero_lam, 0.0)  # gradient of phi's objective part
     fbZ = S._barrier_gradient(s.Z, fZ, lZ, uZ, beta)
     fbT = S._barrier_gradient_T(s.T, fT, lT, uT, beta) if nlp.free_time else jnp.zeros_like(s.T.z)

@@ -113,6 +113,14 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     text = exported.mlir_module()
     assert text.count(f"@{target}") == 1
     assert "tensor<40x50x18x18xf64>" not in set(re.findall(r"tensor<[0-9x]+xf64>", text))
+    # the refinement by a flag a problem (kernel_refine_below): still one launch, one more input
+    flag = jnp.arange(B) % 2 == 0
+    exported = jax.export.export(
+        jax.jit(lambda D, O, R, f: banded_kernel.kernel_solve(D, O, R, interpret=False, flag=f)),
+        platforms=["cuda"], disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(target)],
+    )(*args, flag)
+    text = exported.mlir_module()
+    assert text.count(f"@{target}") == 1 and "tensor<40x1xf64>" in text
 
 
 def test_one_right_hand_side_is_one_column_of_registers():
@@ -275,6 +283,39 @@ def test_kernel_on_the_solvers_normal_matrix():
     x1 = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True)[0]).reshape(-1)
     assert 10 * backward(x) < backward(x1) < 1e-12
     assert np.abs(x1 - ref).max() / np.abs(ref).max() < 1e3 * eps_cond
+    # the refinement by a flag a problem (SolverOptions.kernel_refine_below): each problem of the
+    # batch gets the variant its flag names, the flagged one the refined solve
+    two = lambda a: jnp.stack([a, a])  # noqa: E731
+    xf = np.asarray(banded_kernel.kernel_solve(two(D), two(O), two(r), interpret=True,
+                                               flag=jnp.array([False, True]))).reshape(2, -1)
+    np.testing.assert_allclose(xf[0], x1, rtol=0, atol=1e-15 * np.abs(x1).max())
+    np.testing.assert_allclose(xf[1], x, rtol=0, atol=1e-15 * np.abs(x).max())
+    assert backward(xf[1]) < 1e-15 < backward(xf[0])
+
+
+def test_sqp_refines_near_the_solution(monkeypatch):
+    """The SQP on the fused kernel (Pallas's interpreter, as on a GPU) for one default sample at
+    N = 50 (sample 7 of seed 0): the kernel's inverse factors alone stop the last steps' fast
+    convergence (on the H200, 21 steps against the scan's 16 on the CPU); with the refinement
+    where the KKT error is below 1e-3 (kernel_refine_below) it takes the scan's steps to the
+    scan's optimum, and the option is refused by name where it is not a number >= 0."""
+    import functools
+
+    for name in ("kernel_solve", "kernel_least_squares_solve"):
+        monkeypatch.setattr(banded_kernel, name, functools.partial(getattr(banded_kernel, name), interpret=True))
+    sc = jd.load_scenario("paper")
+    x0 = np.asarray(jd.sample_initial_states(sc, 8, 0))[7:8]
+    gpu = functools.partial(jd.default_options, "gpu", sqp_written_out=False, max_iterations=498)
+    runs = {name: jd.solve_batch(sc, x0, options=gpu(**kw), schedule="map")
+            for name, kw in (("scan", dict(linear_solver="scan")), ("fused", dict(linear_solver="fused")),
+                             ("refined", dict(linear_solver="fused", kernel_refine_below=1e-3)))}
+    steps = {k: int(v.stats.gn_iterations[0]) for k, v in runs.items()}
+    assert all(bool(v.converged[0]) for v in runs.values()), steps
+    assert abs(steps["refined"] - steps["scan"]) <= 1 and steps["fused"] >= steps["refined"] + 2, steps
+    np.testing.assert_allclose(float(runs["refined"].cost[0]), float(runs["scan"].cost[0]), rtol=1e-10)
+    for bad in (-1.0, True, "1e-3"):
+        with pytest.raises(ValueError, match="kernel_refine_below"):
+            solver.SolverOptions(kernel_refine_below=bad)
 
 
 def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
