@@ -294,11 +294,12 @@ def test_kernel_on_the_solvers_normal_matrix():
 
 
 def test_sqp_refines_near_the_solution(monkeypatch):
-    """The SQP on the fused kernel (Pallas's interpreter, as on a GPU) for one default sample at
-    N = 50 (sample 7 of seed 0): the kernel's inverse factors alone stop the last steps' fast
-    convergence (on the H200, 21 steps against the scan's 16 on the CPU); with the refinement
-    where the KKT error is below 1e-3 (kernel_refine_below) it takes the scan's steps to the
-    scan's optimum, and the option is refused by name where it is not a number >= 0."""
+    """The SQP on the fused kernel (Pallas's interpreter, as on a GPU) for one default sample
+    (sample 7 of seed 0; N = 20, the kernel's code paths those of N = 50): the kernel's inverse
+    factors alone stop the last steps' fast convergence (20 steps against the scan's 15; at N = 50
+    21 against 16, on the H200 too); with the refinement where the KKT error is below 1e-3
+    (kernel_refine_below) it takes the scan's steps to the scan's optimum, and the option is
+    refused by name where it is not a number >= 0."""
     import functools
 
     for name in ("kernel_solve", "kernel_least_squares_solve"):
@@ -306,7 +307,7 @@ def test_sqp_refines_near_the_solution(monkeypatch):
     sc = jd.load_scenario("paper")
     x0 = np.asarray(jd.sample_initial_states(sc, 8, 0))[7:8]
     gpu = functools.partial(jd.default_options, "gpu", sqp_written_out=False, max_iterations=498)
-    runs = {name: jd.solve_batch(sc, x0, options=gpu(**kw), schedule="map")
+    runs = {name: jd.solve_batch(sc, x0, nodes=20, options=gpu(**kw), schedule="map")
             for name, kw in (("scan", dict(linear_solver="scan")), ("fused", dict(linear_solver="fused")),
                              ("refined", dict(linear_solver="fused", kernel_refine_below=1e-3)))}
     steps = {k: int(v.stats.gn_iterations[0]) for k, v in runs.items()}
