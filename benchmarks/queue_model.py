@@ -5,11 +5,11 @@
 
 It replays :func:`jaxdetumble.batch._queue_chunk` lock-step by lock-step (lanes take the next
 problem when theirs finishes; once the queue is empty the running problems move to the next,
-narrower width of :func:`jaxdetumble.batch.queue_widths`, each ``1 / --shrink`` of the last) and charges each lock-step of width W
-``overhead * (latency + per_problem * W)``. The defaults are the H200's figures of
-benchmarks/RESULTS.md (2026-12-15): ``step_profile`` measured 12 ms for a step of 1000 problems
-and 28 ms for 4000, and the queue without tail phases ran about 20 % slower per lock-step than a
-bare step. Its lane-step count is checked against ``BatchSolver.steps_executed`` in
+narrower width of :func:`jaxdetumble.batch.queue_widths`, each ``1 / --shrink`` of the last)
+and charges each lock-step of width W ``overhead * (latency + per_problem * W)``. The defaults
+are the H200's figures of benchmarks/RESULTS.md (2026-12-15): ``step_profile`` measured 12 ms
+for a step of 1000 problems and 28 ms for 4000, and the queue without tail phases ran about
+20 % slower per lock-step than a bare step. Its lane-step count is checked against ``BatchSolver.steps_executed`` in
 tests/test_batch.py; the times are a model, not a measurement.
 
 The step counts come from ``--steps`` (an ``.npz`` with ``gn_iterations``) or from solving the
@@ -32,9 +32,9 @@ def lock_steps(iterations, width, min_width=1, chunk=None):
 
 def queue_replay(iterations, width, min_width=1, chunk=None, host_tail=0, shrink=None):
     """``(widths, host)``: the width of every lock-step (as :func:`lock_steps`) and, with
-    ``host_tail`` (``BatchSolver(host_tail=...)``; ``shrink`` as ``BatchSolver(shrink=...)``), for each chunk the steps its handed-off
-    problems still need (they leave the device once the queue is empty and at most
-    ``host_tail`` run; in step calls, as ``rem`` counts them)."""
+    ``host_tail`` (``BatchSolver(host_tail=...)``; ``shrink`` as ``BatchSolver(shrink=...)``),
+    for each chunk the steps its handed-off problems still need (they leave the device once the
+    queue is empty and at most ``host_tail`` run; in step calls, as ``rem`` counts them)."""
     from jaxdetumble.batch import QUEUE_SHRINK_CPU, queue_phases, queue_widths
 
     iterations = np.asarray(iterations)

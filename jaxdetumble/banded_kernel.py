@@ -406,9 +406,9 @@ def fused_solver(options=None, least_squares=False, flagged=False):
     the fused kernel in the variant ``options`` (:class:`KernelOptions`; None: the defaults);
     ``least_squares``: ``solve(G, A, B, d, R)`` for ``H = J^T J + diag(d)``
     (:func:`kernel_least_squares_solve`); ``flagged``: one more argument, a boolean scalar,
-    whether to refine this problem's solve (:func:`kernel_solve`'s ``flag``). Under ``vmap`` one program a problem (one problem
-    alone is a batch of one). (H200, session 12, B = 4000: the solve 4.54 us a problem with 2
-    warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
+    whether to refine this problem's solve (:func:`kernel_solve`'s ``flag``). Under ``vmap``
+    one program a problem (one problem alone is a batch of one). (H200, session 12, B = 4000:
+    the solve 4.54 us a problem with 2 warps against 5.42 with 4; B = 1: 1.13 against 1.08 ms.)"""
     return _fused_solver(KernelOptions() if options is None else options, bool(least_squares),
                          bool(flagged))
 
