@@ -68,21 +68,31 @@ WARPS = (1, 2, 4, 8)
 # (session 26): ``kernel_solve(..., flag=)`` refines the flagged problems only
 # (SolverOptions.kernel_refine_below).
 REFINE = False
+# The symmetric diagonal (Jacobi) scaling H -> S H S, S = diag(H)^-1/2, before the kernel, on:
+# Cholesky's factors are scaling-invariant, the inverse factors' error is not. The SQP's matrix
+# (rho = 1e8 on the defects, an identity on fixed variables: a diagonal from 1 to 2e8) came out
+# of the kernel 28 % wrong (the scan: 7e-5; equilibrated, the kernel 2e-5), its positive
+# definiteness sometimes misjudged, which on the H100 left sample 13817 of seed 0 at 500 steps
+# (benchmarks/RESULTS.md, session 27).
+EQUILIBRATE = True
 
 
 @dataclasses.dataclass(frozen=True)
 class KernelOptions:
     """The fused kernel's variant (static: one compiled kernel each): ``warps``, a program's
-    warps; ``refine``, the step of iterative refinement."""
+    warps; ``refine``, the step of iterative refinement; ``equilibrate``, the Jacobi scaling
+    (:data:`EQUILIBRATE`)."""
 
     warps: int = NUM_WARPS
     refine: bool = REFINE
+    equilibrate: bool = EQUILIBRATE
 
     def __post_init__(self):
         if self.warps not in WARPS:
             raise ValueError(f"warps={self.warps!r} must be one of {WARPS}")
-        if not isinstance(self.refine, bool):
-            raise ValueError(f"refine={self.refine!r} must be True or False")
+        for name in ("refine", "equilibrate"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
 
 
 def _matvec(A, v, trans=False):
@@ -315,8 +325,13 @@ def kernel_solve(D, O, R, interpret=None, options=KernelOptions(), flag=None):
     def prepare(D, O, R):  # n = 1: one zero coupling block, so that O has a block to point at
         return D, (O if O.shape[1] else jnp.zeros(D.shape[:1] + (1, b, b), D.dtype)), R
 
+    def equilibrate(D, O, R):  # S H S, S R; x = S x~
+        s = lax.rsqrt(jnp.diagonal(D, axis1=-2, axis2=-1))  # NaN where H is not positive definite
+        return (D * s[..., :, None] * s[..., None, :], O * s[:, :-1, :, None] * s[:, 1:, None, :],
+                R * s[..., None]), s
+
     return _dispatch(_StoredBlocks, prepare, (D, O, R), interpret, options, fits=b <= TILE,
-                     default=_scan_solve, flag=flag)
+                     default=_scan_solve, flag=flag, equilibrate=equilibrate)
 
 
 def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOptions(), flag=None):
@@ -337,15 +352,26 @@ def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOpti
 
         return _scan_solve(*jax.vmap(lambda *f: LeastSquares(*f).blocks())(G, A, B, d), R)
 
+    def equilibrate(G, A, B, d, R):  # J S and S d S: the columns of x_k's rows scaled by s_k
+        sq = lambda X: jnp.sum(X * X, axis=-2)
+        diag = sq(G) + d
+        diag = diag.at[:, :-1].add(sq(A)).at[:, 1:].add(sq(B))
+        s = lax.rsqrt(diag)
+        return (G * s[:, :, None, :], A * s[:, :-1, None, :], B * s[:, 1:, None, :], d * s * s,
+                R * s[..., None]), s
+
     return _dispatch(functools.partial(_LeastSquaresBlocks, g=g, c=c), prepare, (G, A, B, d, R),
                      interpret, options, fits=(b <= TILE) & (g + 2 * c <= TILE), default=default,
-                     flag=flag)
+                     flag=flag, equilibrate=equilibrate)
 
 
-def _dispatch(source, prepare, args, interpret, options, *, fits, default, flag=None):
+def _dispatch(source, prepare, args, interpret, options, *, fits, default, flag=None,
+              equilibrate=None):
     """``default(*args)`` where the kernel does not run, else the kernel with the block
     ``source`` on ``prepare(*args)`` (the arrays its refs see) and the refinement ``flag``
-    (None: none; the default solve is accurate without it)."""
+    (None: none; the default solve is accurate without it); with ``options.equilibrate`` the
+    kernel solves the system ``equilibrate(*args)`` gives (the args and the scaling ``s``
+    (B, n, b) of the unknowns: x = s x~)."""
     if not fits or args[-1].shape[-1] > TILE:
         return default(*args)
     flagged = flag is not None and not options.refine
@@ -353,7 +379,11 @@ def _dispatch(source, prepare, args, interpret, options, *, fits, default, flag=
 
     def kernel(*a):
         a, f = (a[:-1], a[-1]) if flagged else (a, None)
-        return _pallas_solve(source, *prepare(*a), interpret=bool(interpret), options=options, flag=f)
+        if not options.equilibrate:
+            return _pallas_solve(source, *prepare(*a), interpret=bool(interpret), options=options, flag=f)
+        a, s = equilibrate(*a)
+        X = _pallas_solve(source, *prepare(*a), interpret=bool(interpret), options=options, flag=f)
+        return X * s[..., None]
 
     def fallback(*a):
         return default(*(a[:-1] if flagged else a))

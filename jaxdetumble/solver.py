@@ -141,6 +141,8 @@ class SolverOptions:
     # on the H200 the B = 10,000 queue took 14.48 steps a problem against 12.96 with the scan on
     # the CPU and 13.23 with the refinement always on (benchmarks/RESULTS.md, session 26).
     kernel_refine_below: float = 0.0
+    # The fused kernel solves the Jacobi-scaled system (banded_kernel.EQUILIBRATE, on).
+    kernel_equilibrate: bool = banded_kernel.EQUILIBRATE
     # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
     # registers (banded.LeastSquares), so they never pass through global memory (False: the
     # blocks are formed by XLA and stored, as for the exact Hessian).
@@ -194,7 +196,8 @@ class SolverOptions:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
-        for name in ("kernel_refine", "kernel_least_squares", "sqp_written_out", "sqp_curvature_float32"):
+        for name in ("kernel_refine", "kernel_equilibrate", "kernel_least_squares", "sqp_written_out",
+                     "sqp_curvature_float32"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"{name}={getattr(self, name)!r} must be True or False")
         if (isinstance(self.kernel_refine_below, bool) or not isinstance(self.kernel_refine_below, numbers.Real)
@@ -227,8 +230,8 @@ class SolverOptions:
 
     @property
     def kernel(self) -> banded_kernel.KernelOptions:
-        """The fused kernel's variant (``kernel_warps``, ``kernel_refine``)."""
-        return banded_kernel.KernelOptions(self.kernel_warps, self.kernel_refine)
+        """The fused kernel's variant (``kernel_warps``, ``kernel_refine``, ``kernel_equilibrate``)."""
+        return banded_kernel.KernelOptions(self.kernel_warps, self.kernel_refine, self.kernel_equilibrate)
 
     @property
     def kkt_tol(self) -> float:

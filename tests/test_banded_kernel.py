@@ -94,8 +94,9 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     n, b, B = 51, 18, 40
     args = (jnp.ones((B, n, b, b)), jnp.zeros((B, n - 1, b, b)), jnp.ones((B, n, b, 1)))
     target = "__gpu$xla.gpu.triton"
+    plain = banded_kernel.KernelOptions(equilibrate=False)  # the kernel's operands alone
     exported = jax.export.export(
-        jax.jit(lambda D, O, R: banded_kernel.kernel_solve(D, O, R, interpret=False)),
+        jax.jit(lambda D, O, R: banded_kernel.kernel_solve(D, O, R, interpret=False, options=plain)),
         platforms=["cuda"], disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(target)],
     )(*args)
     text = exported.mlir_module()
@@ -104,6 +105,13 @@ def test_lowers_to_one_triton_kernel_for_cuda():
     assert tensors == {"tensor<40x51x18x18xf64>", "tensor<40x50x18x18xf64>",  # D, O (in)
                        "tensor<40x51x18x1xf64>", "tensor<40x52x18x18xf64>"}  # R, X, Y; W; M
     assert exported.out_avals[0].shape == (B, n, b, 1)
+    # equilibrated (the default): the scaling (B, n, b) around the same one launch
+    exported = jax.export.export(
+        jax.jit(lambda D, O, R: banded_kernel.kernel_solve(D, O, R, interpret=False)),
+        platforms=["cuda"], disabled_checks=[jax.export.DisabledSafetyCheck.custom_call(target)],
+    )(*args)
+    text = exported.mlir_module()
+    assert text.count(f"@{target}") == 1 and "tensor<40x51x18xf64>" in text
     # the least-squares form: J's rows in; no coupling blocks O (n - 1, b, b) are formed
     G, A = jnp.ones((B, n, 6, b)), jnp.ones((B, n - 1, 12, b))
     exported = jax.export.export(
@@ -140,7 +148,7 @@ def test_one_right_hand_side_is_one_column_of_registers():
 def test_kernel_options_are_checked():
     """A bad kernel variant is refused by name, in KernelOptions and in SolverOptions."""
     assert solver.SolverOptions(kernel_warps=2, kernel_refine=False).kernel == banded_kernel.KernelOptions(2, False)
-    for kw, name in ((dict(warps=3), "warps"), (dict(refine=1), "refine")):
+    for kw, name in ((dict(warps=3), "warps"), (dict(refine=1), "refine"), (dict(equilibrate=1), "equilibrate")):
         with pytest.raises(ValueError, match=name):
             banded_kernel.KernelOptions(**kw)
 
@@ -250,10 +258,12 @@ def test_fused_under_vmap_without_a_gpu_is_the_scan():
 
 def test_kernel_on_the_solvers_normal_matrix():
     """On the paper problem's badly conditioned Gauss-Newton matrix (N = 50, 51 blocks of
-    18 x 18, at the initial guess, lightly damped; condition number about 4e7) the kernel with
-    its refinement step satisfies the system to the scan's backward error (4e-16) and agrees
-    with the scan's block Cholesky to the conditioning; without it (the default) the inverse
-    factors give about 2e-14."""
+    18 x 18, at the initial guess, lightly damped; condition number about 4e7) the kernel
+    satisfies the system to the scan's backward error (4e-16) and agrees with the scan's block
+    Cholesky to the conditioning, by its Jacobi scaling (the default) or by its refinement step;
+    with neither the inverse factors give about 2e-14. On the same matrix scaled badly (a
+    diagonal from 1e-4 to 1e4, as the SQP's defect rows and fixed variables make it) the
+    equilibrated kernel's solution is as accurate as the scan's, the plain kernel's far worse."""
     import jaxdetumble as jd
     from jaxdetumble import nlp as _nlp
     from jaxdetumble import solver
@@ -269,37 +279,49 @@ def test_kernel_on_the_solvers_normal_matrix():
 
     D, O = normal_matrix(sc)
     r = jnp.asarray(np.random.default_rng(0).normal(size=D.shape[:2] + (1,)))
-    x = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True,
-                                              options=banded_kernel.KernelOptions(refine=True))[0]).reshape(-1)
+    kernel = lambda D, O, r, **kw: np.asarray(banded_kernel.kernel_solve(  # noqa: E731
+        D[None], O[None], r[None], interpret=True, options=banded_kernel.KernelOptions(**kw))[0]).reshape(-1)
     ref = np.asarray(banded.solve_many(D, O, r)).reshape(-1)
     H = np.asarray(jax.jit(banded.to_dense)(D, O))
     backward = lambda x: np.abs(H @ x - np.asarray(r).reshape(-1)).max() / (np.abs(H).max() * np.abs(x).max())  # noqa: E731
-    assert backward(x) < 1e-15
     eps_cond = np.finfo(float).eps * np.linalg.cond(H)
-    assert np.abs(x - ref).max() / np.abs(ref).max() < 10 * eps_cond
-    # the default (banded_kernel.REFINE, False): the inverse factors alone, a larger backward
-    # error, still far below what a Newton direction needs
+    assert banded_kernel.KernelOptions().equilibrate and solver.SolverOptions().kernel_equilibrate
     assert not banded_kernel.KernelOptions().refine and not solver.SolverOptions().kernel_refine
-    x1 = np.asarray(banded_kernel.kernel_solve(D[None], O[None], r[None], interpret=True)[0]).reshape(-1)
-    assert 10 * backward(x) < backward(x1) < 1e-12
+    x_eq, x_ref = kernel(D, O, r), kernel(D, O, r, equilibrate=False, refine=True)
+    x1 = kernel(D, O, r, equilibrate=False)
+    for x in (x_eq, x_ref):
+        assert backward(x) < 1e-15
+        assert np.abs(x - ref).max() / np.abs(ref).max() < 10 * eps_cond
+    assert 10 * max(backward(x_eq), backward(x_ref)) < backward(x1) < 1e-12
     assert np.abs(x1 - ref).max() / np.abs(ref).max() < 1e3 * eps_cond
     # the refinement by a flag a problem (SolverOptions.kernel_refine_below): each problem of the
     # batch gets the variant its flag names, the flagged one the refined solve
     two = lambda a: jnp.stack([a, a])  # noqa: E731
-    xf = np.asarray(banded_kernel.kernel_solve(two(D), two(O), two(r), interpret=True,
-                                               flag=jnp.array([False, True]))).reshape(2, -1)
+    xf = np.asarray(banded_kernel.kernel_solve(two(D), two(O), two(r), interpret=True, flag=jnp.array([False, True]),
+                                               options=banded_kernel.KernelOptions(equilibrate=False))).reshape(2, -1)
     np.testing.assert_allclose(xf[0], x1, rtol=0, atol=1e-15 * np.abs(x1).max())
-    np.testing.assert_allclose(xf[1], x, rtol=0, atol=1e-15 * np.abs(x).max())
+    np.testing.assert_allclose(xf[1], x_ref, rtol=0, atol=1e-15 * np.abs(x_ref).max())
     assert backward(xf[1]) < 1e-15 < backward(xf[0])
+    # badly scaled: S H S x' = S r (x = S x'); the scaling is undone exactly (powers of two)
+    s = 2.0 ** np.round(np.random.default_rng(1).uniform(-13, 13, size=D.shape[:2]))
+    Ds = D * s[:, :, None] * s[:, None, :]
+    Os = O * s[:-1, :, None] * s[1:, None, :]
+    rs = r * s[..., None]
+    ref_s = np.asarray(banded.solve_many(Ds, Os, rs)).reshape(-1) * s.reshape(-1)
+    err = lambda x: np.abs(x - ref).max() / np.abs(ref).max()  # noqa: E731
+    plain_s = kernel(Ds, Os, rs, equilibrate=False) * s.reshape(-1)
+    eq_s = kernel(Ds, Os, rs) * s.reshape(-1)
+    assert err(eq_s) < 10 * eps_cond and err(ref_s) < 10 * eps_cond
+    assert err(plain_s) > 100 * err(eq_s), (err(plain_s), err(eq_s), err(ref_s))
 
 
-def test_sqp_refines_near_the_solution(monkeypatch):
+def test_sqp_on_the_kernel_takes_the_scans_steps(monkeypatch):
     """The SQP on the fused kernel (Pallas's interpreter, as on a GPU) for one default sample
-    (sample 7 of seed 0; N = 20, the kernel's code paths those of N = 50): the kernel's inverse
-    factors alone stop the last steps' fast convergence (20 steps against the scan's 15; at N = 50
-    21 against 16, on the H200 too); with the refinement where the KKT error is below 1e-3
-    (kernel_refine_below) it takes the scan's steps to the scan's optimum, and the option is
-    refused by name where it is not a number >= 0."""
+    (sample 7 of seed 0; N = 20, the kernel's code paths those of N = 50): equilibrated (the
+    default) it takes the scan's steps to the scan's optimum; the plain kernel's inverse factors
+    stop the last steps' fast convergence (at least two more steps; at N = 50 on the H200 14.48
+    steps a problem against the CPU's 12.96, session 26), which its refinement where the KKT
+    error is below 1e-3 (kernel_refine_below) also mends; bad values are refused by name."""
     import functools
 
     for name in ("kernel_solve", "kernel_least_squares_solve"):
@@ -307,16 +329,20 @@ def test_sqp_refines_near_the_solution(monkeypatch):
     sc = jd.load_scenario("paper")
     x0 = np.asarray(jd.sample_initial_states(sc, 8, 0))[7:8]
     gpu = functools.partial(jd.default_options, "gpu", sqp_written_out=False, max_iterations=498)
+    plain = dict(linear_solver="fused", kernel_equilibrate=False)
     runs = {name: jd.solve_batch(sc, x0, nodes=20, options=gpu(**kw), schedule="map")
             for name, kw in (("scan", dict(linear_solver="scan")), ("fused", dict(linear_solver="fused")),
-                             ("refined", dict(linear_solver="fused", kernel_refine_below=1e-3)))}
+                             ("plain", plain), ("refined", dict(plain, kernel_refine_below=1e-3)))}
     steps = {k: int(v.stats.gn_iterations[0]) for k, v in runs.items()}
     assert all(bool(v.converged[0]) for v in runs.values()), steps
-    assert abs(steps["refined"] - steps["scan"]) <= 1 and steps["fused"] >= steps["refined"] + 2, steps
-    np.testing.assert_allclose(float(runs["refined"].cost[0]), float(runs["scan"].cost[0]), rtol=1e-10)
-    for bad in (-1.0, True, "1e-3"):
-        with pytest.raises(ValueError, match="kernel_refine_below"):
-            solver.SolverOptions(kernel_refine_below=bad)
+    assert abs(steps["fused"] - steps["scan"]) <= 1 and abs(steps["refined"] - steps["scan"]) <= 1, steps
+    assert steps["plain"] >= steps["fused"] + 2, steps
+    for name in ("fused", "refined"):
+        np.testing.assert_allclose(float(runs[name].cost[0]), float(runs["scan"].cost[0]), rtol=1e-10)
+    for name, bad in (("kernel_refine_below", -1.0), ("kernel_refine_below", True),
+                      ("kernel_refine_below", "1e-3"), ("kernel_equilibrate", 1)):
+        with pytest.raises(ValueError, match=name):
+            solver.SolverOptions(**{name: bad})
 
 
 def test_solver_with_the_kernel_in_the_interpreter(monkeypatch):
