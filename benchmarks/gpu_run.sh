@@ -87,7 +87,7 @@
 #                                     the latter (about 9.5 minutes)
 #   bash benchmarks/gpu_run.sh equil  B = 10,000 with no arguments (the kernel's Jacobi scaling, on
 #                                     since session 27) and with --option kernel_equilibrate=False,
-#                                     then B = 100,000 with no arguments (about 8.5 minutes)
+#                                     then B = 100,000 with no arguments (about 9 minutes)
 #   bash benchmarks/gpu_run.sh again  no arguments: B = 10,000 (default chunk), the same in the
 #                                     padded chunk of 16384, B = 100,000, then the 100,000-sample
 #                                     study (about 5.5 minutes)
@@ -240,9 +240,9 @@ if [ "$PART" = refine ]; then  # B = 10,000: the tail phases narrowing by 8 (bef
 fi
 if [ "$PART" = equil ]; then  # B = 10,000 with no arguments (the fused kernel equilibrated),
   # then without the equilibration (before session 27), then B = 100,000 (about 8.5 minutes)
-  bt 130 q10k_equilibrated queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops
-  bt 130 q10k_plain_kernel queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --option kernel_equilibrate=False
-  bt 190 q100k_equilibrated queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops
+  bt 195 q10k_equilibrated queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops
+  bt 195 q10k_plain_kernel queue --chunk-size 0 --repeats 2 --no-ceilings --no-flops --option kernel_equilibrate=False
+  bt 170 q100k_equilibrated queue --batch-sizes 100000 --chunk-size 0 --repeats 1 --no-ceilings --no-flops
   ls -la "$OUT"; exit 0
 fi
 if [ "$PART" = again ]; then  # no arguments, after session 25's changes (the SQP's continued

@@ -24,7 +24,10 @@ as one Pallas kernel in which one program (one warp by default) solves one probl
   ``KernelOptions(refine=True)``, for one step of iterative refinement (the residual
   ``r - H x`` solved with the same factors), which brings the backward error of the inverse
   factors (about 50 times the scan's, 2e-14 on the solver's badly conditioned matrix) down to
-  the scan's (4e-16); off by default (:data:`REFINE`).
+  the scan's (4e-16); off by default (:data:`REFINE`);
+- the system is Jacobi-equilibrated first, ``S H S x~ = S r``, ``S = diag(H)^-1/2``, ``x = S x~``
+  (:data:`EQUILIBRATE`, by XLA around the kernel): the inverse factors' error depends on the
+  scaling, and with it their backward error is the scan's without the refinement.
 
 A solve is then one launch that reads ``D``, ``O`` and ``r`` once, where the scan solve launches
 a few library kernels for each of its ``3 n`` dependent steps (on the H100 at B = 4000 the scan
@@ -72,7 +75,9 @@ REFINE = False
 # Cholesky's factors are scaling-invariant, the inverse factors' error is not. The SQP's matrix
 # (rho = 1e8 on the defects, an identity on fixed variables: a diagonal from 1 to 2e8) came out
 # of the kernel 28 % wrong (the scan: 7e-5; equilibrated, the kernel 2e-5), its positive
-# definiteness sometimes misjudged, which on the H100 left sample 13817 of seed 0 at 500 steps
+# definiteness sometimes misjudged, which on the H100 left sample 13817 of seed 0 at 500 steps;
+# the GPU now takes the CPU's steps (13.0 a problem, 14.5 before). Done by XLA around the
+# kernel: inside it (as each block is loaded) the H200's queue was 5 % slower than without any
 # (benchmarks/RESULTS.md, session 27).
 EQUILIBRATE = True
 

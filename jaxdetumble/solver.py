@@ -139,9 +139,12 @@ class SolverOptions:
     # whose KKT error is at most this (0: none; kernel_refine: every one). Without it the kernel's
     # inverse factors (backward error ~50 times the scan's) stop the last steps' fast convergence:
     # on the H200 the B = 10,000 queue took 14.48 steps a problem against 12.96 with the scan on
-    # the CPU and 13.23 with the refinement always on (benchmarks/RESULTS.md, session 26).
+    # the CPU and 13.23 with the refinement always on (benchmarks/RESULTS.md, session 26), until
+    # the equilibration below mended the cause (session 27: 13.0 steps without the refinement).
     kernel_refine_below: float = 0.0
-    # The fused kernel solves the Jacobi-scaled system (banded_kernel.EQUILIBRATE, on).
+    # The fused kernel solves the Jacobi-scaled system S H S (banded_kernel.EQUILIBRATE, on): its
+    # inverse factors, unlike Cholesky's, depend on the scaling, and the SQP's matrix is badly
+    # scaled (H100, B = 10,000: 13.0 steps a problem and 9434 solved/s against 14.5 and 9032).
     kernel_equilibrate: bool = banded_kernel.EQUILIBRATE
     # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
     # registers (banded.LeastSquares), so they never pass through global memory (False: the
