@@ -307,7 +307,9 @@ class SolverState(NamedTuple):
     beta: jax.Array  # barrier parameter
     mu: jax.Array  # Levenberg-Marquardt damping
     c_prev: jax.Array  # max |c| at the last multiplier update
-    n_stuck: jax.Array  # consecutive multiplier updates without progress in max |c|
+    # consecutive multiplier updates without progress in max |c| (SQP: 1 after a failed
+    # factorisation, sqp.inertia_correction)
+    n_stuck: jax.Array
     steps: jax.Array  # Gauss-Newton steps taken
     outer: jax.Array  # multiplier updates
     status: jax.Array

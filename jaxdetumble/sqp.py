@@ -14,8 +14,9 @@ augmented Lagrangian whose multipliers change only between inner problems:
   a fixed point ``c = 0`` exactly, whatever ``rho``).
 - Inertia: the matrix is positive definite iff ``W + Sigma`` is on the null space of ``J`` (for
   ``rho`` large), the condition of a descent step; where the Cholesky factorisation fails the
-  step is rejected and ``delta`` raised (1e-4, then x8; /3 after a success), IPOPT's inertia
-  correction, one factorisation a step.
+  step is rejected and ``delta`` raised (1e-4, then x8; /3 after a success, but held for the
+  step after a raise: :func:`inertia_correction`), IPOPT's inertia correction, one factorisation
+  a step.
 - Line search: a filter on ``(theta, phi)``, ``theta = |c|_1``, ``phi`` the barrier objective,
   with IPOPT's switching condition and Armijo test on ``phi`` for small ``theta``; backtracking
   from the fraction-to-the-boundary length (the first trial alone, the shorter ones only where
@@ -70,6 +71,20 @@ CURVATURE_REF = 10.0
 def empty_filter(dtype) -> jax.Array:
     """(2, FILTER_SIZE): the filter's (theta, phi) entries, +inf where empty."""
     return jnp.full((2, FILTER_SIZE), jnp.inf, dtype)
+
+
+def inertia_correction(ok, delta, raised):
+    """``(delta, raised)`` after a step whose factorisation succeeded (``ok``) or failed: a
+    failure raises ``delta`` (``_DELTA_FIRST``, then ``x _DELTA_UP``) and sets ``raised``; a
+    success lowers it (``/ _DELTA_DOWN``, to 0 below 1e-20) unless the step before raised it,
+    where it is held. IPOPT refactors within the iteration until the inertia is right, here a
+    failure costs a whole step: lowered at once, ``delta`` fell below what the matrix had just
+    needed and about every third step of the slowest samples failed (sample 1049 of seed 0:
+    143 steps, held 57; IPOPT 43 iterations; benchmarks/RESULTS.md, session 27)."""
+    down = jnp.where(raised, 1.0, _DELTA_DOWN)
+    lowered = jnp.where(delta / down < 1e-20, 0.0, delta / down)
+    return (jnp.where(ok, lowered, jnp.where(delta == 0, _DELTA_FIRST, _DELTA_UP * delta)),
+            jnp.logical_not(ok))
 
 
 def regularisation(nlp: NLP, opts) -> jax.Array:
@@ -203,8 +218,7 @@ def step(nlp: NLP, opts, s):
     filt = jnp.where(accept & ~f_type[j], filt.at[:, slot].set(entry), filt)
 
     # Inertia correction: raised after a failed factorisation (or a line search failed to LS_MIN).
-    mu = jnp.where(ok, jnp.where(s.mu / _DELTA_DOWN < 1e-20, 0.0, s.mu / _DELTA_DOWN),
-                   jnp.where(s.mu == 0, _DELTA_FIRST, _DELTA_UP * s.mu))
+    mu, raised = inertia_correction(ok, s.mu, s.n_stuck > 0)
     # A failed line search: the next step (the same point and matrix) goes on backtracking from
     # where this one stopped, down to LS_MIN; below it the damping is raised and it starts again.
     shorter = s.ls_start * 0.5 ** opts.line_search_steps
@@ -238,5 +252,5 @@ def step(nlp: NLP, opts, s):
         outer=s.outer + (upd & ~keep).astype(s.outer.dtype), status=status, kkt_error=kkt0,
         max_defect=cmax, full=take & (j == 0) & (alpha == 1.0),
         filter=jnp.where(keep, s.filter, filt), theta0=theta0,
-        ls_start=jnp.where(keep, s.ls_start, ls_start),
+        ls_start=jnp.where(keep, s.ls_start, ls_start), n_stuck=raised.astype(s.n_stuck.dtype),
     )

@@ -246,6 +246,40 @@ def test_failed_line_search_goes_on_backtracking(variants):
     assert abs(cost - float(ref.cost)) <= 1e-8 * float(ref.cost), (cost, float(ref.cost))
 
 
+def test_inertia_correction_is_held_after_a_raise():
+    """``delta`` after a sequence of factorisations (True: succeeded): raised to 1e-4 at the
+    first failure, x8 at the next, held for the success right after a raise, then /3 a
+    success, and to 0 once below 1e-20; against the rule written out here step by step."""
+    seq = [True, False, False, True, True, True, False, True, True] + [True] * 40
+    delta, raised, got, want, w, held = 0.0, False, [], [], 0.0, False
+    for ok in seq:
+        delta, raised = (float(a) for a in sqp.inertia_correction(jnp.asarray(ok), jnp.asarray(delta),
+                                                                    jnp.asarray(raised)))
+        got.append(delta)
+        if not ok:
+            w, held = (1e-4 if w == 0 else 8 * w), True
+        else:
+            w, held = (w if held else (0.0 if w / 3 < 1e-20 else w / 3)), False
+        want.append(w)
+    np.testing.assert_allclose(got, want, rtol=1e-15)
+    assert got[:6] == pytest.approx([0.0, 1e-4, 8e-4, 8e-4, 8e-4 / 3, 8e-4 / 9])
+    assert got[-1] == 0.0 and got[7] == got[6] == pytest.approx(8e-4 / 9 * 8)
+
+
+def test_hard_sample_takes_about_ipopts_iterations(solved):
+    """Sample 3446 of the default distribution (seed 0), N = 20: its Hessian is indefinite for
+    many steps, and with ``delta`` lowered right after each raise every other factorisation
+    failed (108 steps); with it held (:func:`jaxdetumble.sqp.inertia_correction`) it takes
+    under twice IPOPT's 28 iterations, to IPOPT's optimum."""
+    sc = jd.load_scenario("paper")
+    x0 = np.asarray(jd.sample_initial_states(sc, 3447, 0))[3446:]
+    sol = jd.solve(Problems(sc, x0).element(0), nodes=N, options=SQP)  # the fixture's compile
+    ref = IpoptReference(nodes=N).solve(sc, x0[0])
+    assert bool(sol.converged) and ref.success
+    assert int(sol.stats.gn_iterations) <= 2 * ref.iterations, (int(sol.stats.gn_iterations), ref.iterations)
+    assert abs(float(sol.cost) - ref.cost) <= 1e-6 * ref.cost
+
+
 def test_infeasible_problem_is_reported(variants):
     """10 kg m/s of momentum cannot be removed with 0.01 N in 10 s."""
     paper = variants["paper"]
