@@ -331,7 +331,7 @@ def kernel_solve(D, O, R, interpret=None, options=KernelOptions(), flag=None):
         return D, (O if O.shape[1] else jnp.zeros(D.shape[:1] + (1, b, b), D.dtype)), R
 
     def equilibrate(D, O, R):  # S H S, S R; x = S x~
-        s = lax.rsqrt(jnp.diagonal(D, axis1=-2, axis2=-1))  # NaN where H is not positive definite
+        s = lax.rsqrt(jnp.diagonal(D, axis1=-2, axis2=-1))  # non-finite x where a diagonal entry <= 0
         return (D * s[..., :, None] * s[..., None, :], O * s[:, :-1, :, None] * s[:, 1:, None, :],
                 R * s[..., None]), s
 
