@@ -307,9 +307,7 @@ class SolverState(NamedTuple):
     beta: jax.Array  # barrier parameter
     mu: jax.Array  # Levenberg-Marquardt damping
     c_prev: jax.Array  # max |c| at the last multiplier update
-    # consecutive multiplier updates without progress in max |c| (SQP: 1 after a failed
-    # factorisation, sqp.inertia_correction)
-    n_stuck: jax.Array
+    n_stuck: jax.Array  # consecutive multiplier updates without progress in max |c|
     steps: jax.Array  # Gauss-Newton steps taken
     outer: jax.Array  # multiplier updates
     status: jax.Array
@@ -321,6 +319,7 @@ class SolverState(NamedTuple):
     filter: jax.Array  # algorithm="sqp": (2, sqp.FILTER_SIZE) filter entries (theta, phi)
     theta0: jax.Array  # algorithm="sqp": |c|_1 at the first step (-1 before it)
     ls_start: jax.Array  # algorithm="sqp": the first trial length's fraction of the longest step
+    delta_raised: jax.Array  # algorithm="sqp": the last factorisation failed (inertia_correction)
 
 
 def _gradient(nlp: NLP, d, lam, rho):
@@ -531,6 +530,7 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
         full=jnp.asarray(False),
         exact=jnp.asarray(opts.hessian == "exact"),
         filter=empty_filter(Z0.dtype), theta0=f64(-1.0), ls_start=f64(1.0),
+        delta_raised=jnp.asarray(False),
     )
 
 
@@ -658,6 +658,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
         status=status, kkt_error=kkt0, max_defect=cmax, n_slow=n_slow,
         full=take & (j == 0) & (alpha == 1.0),
         exact=exact, filter=s.filter, theta0=s.theta0, ls_start=s.ls_start,
+        delta_raised=s.delta_raised,
     )
 
 

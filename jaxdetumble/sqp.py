@@ -218,7 +218,7 @@ def step(nlp: NLP, opts, s):
     filt = jnp.where(accept & ~f_type[j], filt.at[:, slot].set(entry), filt)
 
     # Inertia correction: raised after a failed factorisation (or a line search failed to LS_MIN).
-    mu, raised = inertia_correction(ok, s.mu, s.n_stuck > 0)
+    mu, raised = inertia_correction(ok, s.mu, s.delta_raised)
     # A failed line search: the next step (the same point and matrix) goes on backtracking from
     # where this one stopped, down to LS_MIN; below it the damping is raised and it starts again.
     shorter = s.ls_start * 0.5 ** opts.line_search_steps
@@ -252,5 +252,5 @@ def step(nlp: NLP, opts, s):
         outer=s.outer + (upd & ~keep).astype(s.outer.dtype), status=status, kkt_error=kkt0,
         max_defect=cmax, full=take & (j == 0) & (alpha == 1.0),
         filter=jnp.where(keep, s.filter, filt), theta0=theta0,
-        ls_start=jnp.where(keep, s.ls_start, ls_start), n_stuck=raised.astype(s.n_stuck.dtype),
+        ls_start=jnp.where(keep, s.ls_start, ls_start), delta_raised=raised,
     )
