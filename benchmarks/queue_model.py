@@ -9,8 +9,9 @@ narrower width of :func:`jaxdetumble.batch.queue_widths`, each ``1 / --shrink`` 
 and charges each lock-step of width W ``overhead * (latency + per_problem * W)``. The defaults
 are the H200's figures of benchmarks/RESULTS.md (2026-12-15): ``step_profile`` measured 12 ms
 for a step of 1000 problems and 28 ms for 4000, and the queue without tail phases ran about
-20 % slower per lock-step than a bare step. Its lane-step count is checked against ``BatchSolver.steps_executed`` in
-tests/test_batch.py; the times are a model, not a measurement.
+20 % slower per lock-step than a bare step. Its lane-step count is checked against
+``BatchSolver.steps_executed`` in tests/test_batch.py; the times are a model, not a
+measurement.
 
 The step counts come from ``--steps`` (an ``.npz`` with ``gn_iterations``) or from solving the
 ``--n`` samples of the paper distribution on this machine (``solve_batch``, default options).

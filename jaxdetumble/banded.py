@@ -226,11 +226,17 @@ def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None, ref
     (:meth:`LeastSquares.blocks`) and solved by ``method``. ``refine`` as for
     :func:`solve_many`."""
     if resolve_method(method) == "fused":
-        from jaxdetumble.banded_kernel import fused_solver
-
-        flag = () if refine is None else (refine,)
-        return fused_solver(kernel, least_squares=True, flagged=bool(flag))(H.G, H.A, H.B, H.d, R, *flag)
+        return _fused(kernel, (H.G, H.A, H.B, H.d, R), refine, least_squares=True)
     return solve_many(*H.blocks(), R, method, kernel)
+
+
+def _fused(kernel, args, refine, least_squares=False):
+    """The fused kernel's solve of ``args`` (:func:`jaxdetumble.banded_kernel.fused_solver`),
+    with the refinement flag ``refine`` as one more argument where it is given."""
+    from jaxdetumble.banded_kernel import fused_solver
+
+    flag = () if refine is None else (refine,)
+    return fused_solver(kernel, least_squares=least_squares, flagged=bool(flag))(*args, *flag)
 
 
 def resolve_method(method):
@@ -260,10 +266,7 @@ def solve_many(D, O, R, method="scan", kernel=None, refine=None):
     if method == "lanes":
         return _lanes(D, O, R)
     if method == "fused":
-        from jaxdetumble.banded_kernel import fused_solver
-
-        flag = () if refine is None else (refine,)
-        return fused_solver(kernel, flagged=bool(flag))(D, O, R, *flag)
+        return _fused(kernel, (D, O, R), refine)
     return cho_solve(cholesky(D, O), R)
 
 

@@ -370,8 +370,7 @@ def kernel_least_squares_solve(G, A, B, d, R, interpret=None, options=KernelOpti
                      flag=flag, equilibrate=equilibrate)
 
 
-def _dispatch(source, prepare, args, interpret, options, *, fits, default, flag=None,
-              equilibrate=None):
+def _dispatch(source, prepare, args, interpret, options, *, fits, default, equilibrate, flag=None):
     """``default(*args)`` where the kernel does not run, else the kernel with the block
     ``source`` on ``prepare(*args)`` (the arrays its refs see) and the refinement ``flag``
     (None: none; the default solve is accurate without it); with ``options.equilibrate`` the
@@ -381,17 +380,17 @@ def _dispatch(source, prepare, args, interpret, options, *, fits, default, flag=
         return default(*args)
     flagged = flag is not None and not options.refine
     extra = (flag,) if flagged else ()
+    split = lambda a: (a[:-1], a[-1]) if flagged else (a, None)  # noqa: E731 (operands, flag)
 
     def kernel(*a):
-        a, f = (a[:-1], a[-1]) if flagged else (a, None)
-        if not options.equilibrate:
-            return _pallas_solve(source, *prepare(*a), interpret=bool(interpret), options=options, flag=f)
-        a, s = equilibrate(*a)
+        a, f = split(a)
+        if options.equilibrate:
+            a, s = equilibrate(*a)
         X = _pallas_solve(source, *prepare(*a), interpret=bool(interpret), options=options, flag=f)
-        return X * s[..., None]
+        return X * s[..., None] if options.equilibrate else X
 
     def fallback(*a):
-        return default(*(a[:-1] if flagged else a))
+        return default(*split(a)[0])
 
     if interpret is None:
         if jax.default_backend() != "gpu":  # no GPU here: do not even trace the kernel
