@@ -674,7 +674,9 @@ class BatchSolver:
         self.steps_executed += fb.steps_executed - steps
         self.fallback_problems += len(redo)
         keep = _solver.keeps_fallback(np.asarray(sol.status)[redo], again.status)
-        redo, again = redo[keep], jax.tree.map(lambda a: np.asarray(a)[keep], with_fallback(again.solution))
+        first_steps = np.asarray(sol.stats.gn_iterations)[redo]
+        again = with_fallback(again.solution, first_steps)
+        redo, again = redo[keep], jax.tree.map(lambda a: np.asarray(a)[keep], again)
 
         def put(x, y):
             x = np.array(x)

@@ -64,6 +64,8 @@ def run(args) -> int:
     print(f"peak base force {s['peak_base_force_N']:.4g} N   peak base torque {s['peak_base_torque_Nm']:.4g} N m")
     sqp = options.algorithm == "sqp" or s["fallback"]
     steps, updates = ("SQP steps", "barrier updates") if sqp else ("Gauss-Newton steps", "multiplier updates")
+    if s["fallback"]:  # stats.gn_iterations counts both solves' steps
+        steps = "steps (the augmented Lagrangian's Gauss-Newton steps, then the SQP's)"
     if s["fallback"] and float(solution.stats.curvature) > FALLBACK_CURVATURE:
         print(f"fallback: a slow motion for its boxes (curvature {float(solution.stats.curvature):.3g} > "
               f"{FALLBACK_CURVATURE:g}), where the augmented Lagrangian's absolute defect tolerance "

@@ -17,7 +17,9 @@ class SolveStats:
     """Solver statistics. Units: SI for defects and bound violations; ``stationarity`` is the
     KKT error in scaled variables with the objective normalised by the initial guess's cost."""
 
-    gn_iterations: jax.Array  # solver steps, accepted or rejected (Gauss-Newton or SQP)
+    # solver steps, accepted or rejected (Gauss-Newton or SQP); of a problem solved again by the
+    # fallback (``fallback``), both solves' steps
+    gn_iterations: jax.Array
     outer_iterations: jax.Array  # multiplier updates (augmented Lagrangian), barrier updates (SQP)
     max_defect: jax.Array  # max |defect| (SI units of the state)
     max_bound_violation: jax.Array  # max violation of any box bound or boundary condition
@@ -30,7 +32,7 @@ class SolveStats:
     # True where SolverOptions.fallback solved it again and its result is returned (the augmented
     # Lagrangian ended MAX_ITERATIONS or STALLED, or converged on a slow motion, curvature above
     # solver.FALLBACK_CURVATURE, and the fallback converged too): every other field is then the
-    # fallback solve's
+    # fallback solve's, but for ``gn_iterations`` (both solves' steps)
     fallback: jax.Array
 
 

@@ -62,16 +62,21 @@ def solve(scenario, method: str = "trapezoidal", nodes: int = 50,
     return _solve_differentiable(scenario, method, nodes, options, attitude)
 
 
-def with_fallback(sol: Solution) -> Solution:
-    """``sol`` (a fallback solve's result) with ``stats.fallback`` set."""
+def with_fallback(sol: Solution, first_steps) -> Solution:
+    """``sol`` (a fallback solve's result) with ``stats.fallback`` set and ``first_steps`` (the
+    first solve's ``gn_iterations``) added to its ``gn_iterations``: a fallen-back problem's
+    steps count both solves."""
     flag = jnp.ones(jnp.shape(sol.stats.fallback), bool)
-    return dataclasses.replace(sol, stats=dataclasses.replace(sol.stats, fallback=flag))
+    steps = sol.stats.gn_iterations + first_steps
+    return dataclasses.replace(sol, stats=dataclasses.replace(sol.stats, fallback=flag, gn_iterations=steps))
 
 
 def fallback_result(first: Solution, again: Solution) -> Solution:
     """The Solution returned after a fallback solve (one problem, concrete): ``again`` marked
     (:func:`with_fallback`) where :func:`jaxdetumble.solver.keeps_fallback`, else ``first``."""
-    return with_fallback(again) if keeps_fallback(first.status, again.status) else first
+    if not keeps_fallback(first.status, again.status):
+        return first
+    return with_fallback(again, first.stats.gn_iterations)
 
 
 @functools.partial(jax.custom_jvp, nondiff_argnums=(1, 2, 3, 4))

@@ -430,6 +430,7 @@ def test_fallback_in_a_batch(scenario, batch, singles):
         assert abs(float(bs.cost[i]) - ref.cost) <= 1e-8 * ref.cost, (i, float(bs.cost[i]), ref.cost)
         one = jd.solve(sc, nodes=N)  # the same choice alone
         assert bool(one.stats.fallback) and abs(float(one.cost) - float(bs.cost[i])) <= 1e-12 * ref.cost
+        assert int(bs.stats.gn_iterations[i]) == int(one.stats.gn_iterations)  # both solves' steps
     np.testing.assert_array_equal(bs.states[0], np.asarray(singles[0].states))
     assert not bs.stats.fallback.flags.writeable
 

@@ -162,6 +162,11 @@ def test_fallback_solves_where_the_augmented_lagrangian_stalls(variants):
     assert bool(sol.stats.fallback) and bool(sol.converged), sol.message
     ref = IpoptReference(nodes=N).solve(sc)
     assert ref.success and abs(float(sol.cost) - ref.cost) <= 1e-8 * ref.cost, (float(sol.cost), ref.cost)
+    # its steps count both solves: the augmented Lagrangian's (to its limit) and the SQP's
+    first = jd.solve(sc, nodes=N, options=jd.SolverOptions(fallback=None))
+    again = jd.solve(sc, nodes=N, options=SQP)
+    assert not bool(first.converged) and abs(float(again.cost) - float(sol.cost)) <= 1e-12 * ref.cost
+    assert int(sol.stats.gn_iterations) == int(first.stats.gn_iterations) + int(again.stats.gn_iterations)
     # the same plan but for a weakly determined direction (2.5e-5 apart; as the paper's yaw)
     assert np.max(np.abs(np.asarray(sol.states) - ref.states)) <= 1e-4
     assert jd.SolverOptions().fallback_options == SQP and SQP.fallback_options is None
