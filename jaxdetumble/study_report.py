@@ -197,6 +197,7 @@ def write_plots(table: dict, directory: Path) -> dict:
     fig, ax = plt.subplots(figsize=(5, 3.5))
     it = table["gn_iterations"]
     ax.hist(it, bins=np.arange(0, int(np.max(it)) + 6, 5))
-    ax.set(xlabel="solver steps (Gauss-Newton or SQP; a fallback's: both solves')", ylabel="samples", title="Solver iterations")
+    ax.set(xlabel="solver steps (Gauss-Newton or SQP; a fallback's: both solves')",
+           ylabel="samples", title="Solver iterations")
     save(fig, "iterations_hist")
     return files

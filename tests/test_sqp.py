@@ -411,7 +411,8 @@ def test_solve_command_falls_back_to_the_sqp(variants, tmp_path, capsys):
     one = jd.solve(sc, nodes=N)
     assert abs(written["cost"] - float(one.cost)) <= 1e-12 * float(one.cost)
     # both solves' steps (stats.gn_iterations), named as such
-    assert f"{int(one.stats.gn_iterations)} steps (the augmented Lagrangian's Gauss-Newton steps, then the SQP's)" in out
+    steps = "steps (the augmented Lagrangian's Gauss-Newton steps, then the SQP's)"
+    assert f"{int(one.stats.gn_iterations)} {steps}" in out
     # a slow motion: the augmented Lagrangian converged, the report says why it went again
     paper = variants["paper"]
     v0, om = (np.asarray(paper.v0) * 1e-3).tolist(), (np.asarray(paper.omega0) * 1e-3).tolist()
