@@ -63,9 +63,9 @@ def run(args) -> int:
     print(f"cost     {s['cost']:.9g}    T {s['T']:.4f} s")
     print(f"peak base force {s['peak_base_force_N']:.4g} N   peak base torque {s['peak_base_torque_Nm']:.4g} N m")
     sqp = options.algorithm == "sqp" or s["fallback"]
-    steps, updates = ("SQP steps", "barrier updates") if sqp else ("Gauss-Newton steps", "multiplier updates")
-    if s["fallback"]:  # stats.gn_iterations counts both solves' steps
-        steps = "steps (the augmented Lagrangian's Gauss-Newton steps, then the SQP's)"
+    updates = "barrier updates" if sqp else "multiplier updates"
+    steps = ("steps (the augmented Lagrangian's Gauss-Newton steps, then the SQP's)" if s["fallback"]
+             else "SQP steps" if sqp else "Gauss-Newton steps")  # a fallback's: both solves' steps
     if s["fallback"] and float(solution.stats.curvature) > FALLBACK_CURVATURE:
         print(f"fallback: a slow motion for its boxes (curvature {float(solution.stats.curvature):.3g} > "
               f"{FALLBACK_CURVATURE:g}), where the augmented Lagrangian's absolute defect tolerance "
