@@ -77,7 +77,7 @@ def add_option_arguments(ap):
                     help="SolverOptions.sqp_curvature_float32=True: the SQP's curvature in float32")
     ap.add_argument("--line-search-steps", type=int, default=None,
                     help="SolverOptions.line_search_steps (trial lengths a step)")
-    ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused"),
+    ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused", "native"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
                          "fused kernel on a GPU, the scan elsewhere)")
 

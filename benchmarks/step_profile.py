@@ -145,6 +145,15 @@ def main(argv=None):
     variants = set()  # the kernel's variants (GPU only): warps a program, refinement
     if args.device == "cpu":
         parts["LAPACK banded Cholesky + solve (callback)"] = (lapack_solve, None)
+        from jaxdetumble import native
+
+        if native.available():  # linear_solver="native" (jaxdetumble/native.py)
+            nat = solver.SolverOptions(algorithm="sqp", linear_solver="native")
+            parts["block Cholesky + solve (native)"] = (
+                jax.vmap(lambda D, O, r: banded.solve(D, O, r, "native")[0]), None)
+            parts["sqp step, native"] = (lambda s: _sqp.step(p, nat, s), (s_sqp,))
+            parts["solver step, linear_solver=\"native\""] = (
+                lambda s: solver.step(p, solver.SolverOptions(linear_solver="native"), s), (s,))
     else:
         from jaxdetumble import banded_kernel
 
@@ -171,6 +180,7 @@ def main(argv=None):
             print(f"| {name} | {B} | {dt / B * 1e3:.4g} | {c:.1f} |")
     ref = jax.vmap(lambda D, O, r: banded.solve(D, O, r)[0])(*bat(D, O, r))
     checks = [("lanes-last", lanes), ("fused kernel", fused),
+              ("native", jax.vmap(lambda D, O, r: banded.solve(D, O, r, "native")[0])),
               ("cyclic reduction", jax.vmap(lambda D, O, r: banded.solve(D, O, r, "cyclic")[0]))]
     checks += [(name, f) for name, (f, _) in parts.items() if name in variants]
     def against(name, x, ref):

@@ -24,6 +24,9 @@ and a corner scalar ``c``). Three solvers, all O(n b^3):
 - ``"fused"`` (:mod:`jaxdetumble.banded_kernel`): the sequential block Cholesky as one Pallas
   (Triton) kernel on NVIDIA GPUs, one program a problem, each block a register tile, with the
   inverse factors; a solve is one kernel launch. Elsewhere it is the scan.
+- ``"native"`` (:mod:`jaxdetumble.native`): the sequential block Cholesky as native code on the
+  CPU, one XLA FFI call for the whole batch, built the first time with the system's C++ compiler.
+  On an accelerator it is the scan.
 
 A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
 which callers test for.
@@ -40,7 +43,7 @@ import jax.numpy as jnp
 from jax import lax
 from jax.scipy.linalg import solve_triangular
 
-METHODS = ("auto", "scan", "cyclic", "lanes", "fused")
+METHODS = ("auto", "scan", "cyclic", "lanes", "fused", "native")
 
 
 def _lane_chol(A):
@@ -204,19 +207,26 @@ class LeastSquares:
         D_k = G_k^T G_k + A_k^T A_k + B_{k-1}^T B_{k-1} + diag(d_k),  O_k = A_k^T B_k.
 
     A Gauss-Newton matrix in this form is solved by the fused kernel without its blocks ever
-    being stored (:func:`least_squares_solve_many`)."""
+    being stored (:func:`least_squares_solve_many`). ``D_extra``, ``O_extra`` (both or neither):
+    stored blocks added to ``D`` and ``O`` (the SQP's curvature), for the native solve (the fused
+    kernel then takes the formed blocks)."""
 
     G: jax.Array
     A: jax.Array
     B: jax.Array
     d: jax.Array
+    D_extra: jax.Array | None = None
+    O_extra: jax.Array | None = None
 
     def blocks(self):
         """``(D, O)``: (n, b, b) and (n - 1, b, b)."""
         gram = lambda X, Y: jnp.einsum("kci,kcj->kij", X, Y)
         D = gram(self.G, self.G) + jax.vmap(jnp.diag)(self.d)
         D = D.at[:-1].add(gram(self.A, self.A)).at[1:].add(gram(self.B, self.B))
-        return D, gram(self.A, self.B)
+        O = gram(self.A, self.B)
+        if self.D_extra is not None:
+            D, O = D + self.D_extra, O + self.O_extra
+        return D, O
 
 
 def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None, refine=None):
@@ -225,9 +235,14 @@ def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None, ref
     (:func:`jaxdetumble.banded_kernel.kernel_least_squares_solve`), else the blocks are formed
     (:meth:`LeastSquares.blocks`) and solved by ``method``. ``refine`` as for
     :func:`solve_many`."""
-    if resolve_method(method) == "fused":
+    resolved = resolve_method(method)
+    if resolved == "fused" and H.D_extra is None:
         return _fused(kernel, (H.G, H.A, H.B, H.d, R), refine, least_squares=True)
-    return solve_many(*H.blocks(), R, method, kernel)
+    if resolved == "native" and jax.default_backend() == "cpu":
+        from jaxdetumble import native
+
+        return native.least_squares_solve_many(H.G, H.A, H.B, H.d, R, H.D_extra, H.O_extra)
+    return solve_many(*H.blocks(), R, method, kernel, refine)
 
 
 def _fused(kernel, args, refine, least_squares=False):
@@ -240,12 +255,20 @@ def _fused(kernel, args, refine, least_squares=False):
 
 
 def resolve_method(method):
-    """The method ``"auto"`` stands for here (``"fused"`` where a GPU is JAX's default
-    backend, else ``"scan"``); a bad name raises ``ValueError``."""
+    """The method ``"auto"`` stands for here: ``"fused"`` where a GPU is JAX's default backend,
+    ``"native"`` on the CPU where it could be built (:func:`jaxdetumble.native.available`), else
+    ``"scan"``; a bad name raises ``ValueError``."""
     if method not in METHODS:
         raise ValueError(f"method={method!r} must be one of {METHODS}")
     if method == "auto":
-        return "fused" if jax.default_backend() == "gpu" else "scan"
+        backend = jax.default_backend()
+        if backend == "gpu":
+            return "fused"
+        if backend == "cpu":
+            from jaxdetumble import native
+
+            return "native" if native.available() else "scan"
+        return "scan"
     return method
 
 
@@ -267,6 +290,10 @@ def solve_many(D, O, R, method="scan", kernel=None, refine=None):
         return _lanes(D, O, R)
     if method == "fused":
         return _fused(kernel, (D, O, R), refine)
+    if method == "native" and jax.default_backend() == "cpu":
+        from jaxdetumble import native
+
+        return native.solve_many(D, O, R)
     return cho_solve(cholesky(D, O), R)
 
 

@@ -197,6 +197,11 @@ class SolverOptions:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
         if self.linear_solver not in banded.METHODS:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
+        if self.linear_solver == "native":
+            from jaxdetumble import native
+
+            if not native.available():
+                raise ValueError(f"linear_solver='native' is not available here: {native.build_error()}")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
         for name in ("kernel_refine", "kernel_equilibrate", "kernel_least_squares", "sqp_written_out",
@@ -330,11 +335,12 @@ def _gradient(nlp: NLP, d, lam, rho):
 
 def _least_squares(opts: SolverOptions, d):
     """Whether the step's matrix goes to the solve as J's rows (:class:`banded.LeastSquares`):
-    Gauss-Newton with the node model, on the fused kernel, which then never stores the blocks
-    (unmeasured on a GPU as yet: benchmarks/RESULTS.md, session 13). Elsewhere the blocks are
-    formed by the model's ``normal`` and masked as before, so the CPU iterates stay the same."""
+    Gauss-Newton with the node model, on the fused kernel or the native CPU solve, which then
+    form the blocks themselves (the kernel in registers, never storing them). Elsewhere the
+    blocks are formed by the model's ``normal`` and masked. ``kernel_least_squares=False``: the
+    blocks formed by XLA and stored for either."""
     return (opts.kernel_least_squares and opts.hessian == "gauss-newton" and hasattr(d, "factors")
-            and banded.resolve_method(opts.linear_solver) == "fused")
+            and banded.resolve_method(opts.linear_solver) in ("fused", "native"))
 
 
 def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho, exact):

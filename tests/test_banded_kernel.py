@@ -243,9 +243,12 @@ def test_fused_under_vmap_without_a_gpu_is_the_scan():
     fused = jax.jit(jax.vmap(lambda D, O, r: banded.solve_many(D, O, r, "fused")))(D, O, r)
     scan = jax.jit(jax.vmap(lambda D, O, r: banded.solve_many(D, O, r, "scan")))(D, O, r)
     np.testing.assert_array_equal(np.asarray(fused), np.asarray(scan))
-    # "auto" (the solver's default) is the scan without a GPU, the fused kernel with one
+    # "auto" (the solver's default) is, without a GPU, the native solve where it is built (else
+    # the scan; tests/test_native.py), the fused kernel with one
     auto = jax.jit(jax.vmap(lambda D, O, r: banded.solve_many(D, O, r, "auto")))(D, O, r)
-    np.testing.assert_array_equal(np.asarray(auto), np.asarray(scan))
+    own = jax.jit(jax.vmap(lambda D, O, r: banded.solve_many(D, O, r, banded.resolve_method("auto"))))(D, O, r)
+    np.testing.assert_array_equal(np.asarray(auto), np.asarray(own))
+    np.testing.assert_allclose(np.asarray(auto), np.asarray(scan), rtol=1e-12, atol=1e-14)
     assert jd.SolverOptions().linear_solver == "auto"
     one = banded.solve_many(D[1], O[1], r[1], "fused")
     np.testing.assert_allclose(np.asarray(one), np.asarray(scan[1]), rtol=1e-13, atol=1e-14)

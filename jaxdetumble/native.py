@@ -1,0 +1,141 @@
+"""The block-tridiagonal Cholesky solve as native CPU code: ``linear_solver="native"``.
+
+XLA's CPU backend runs the scan solve (:func:`jaxdetumble.banded.cholesky`) as ``3 n`` dependent
+steps of a few small library calls each, about 0.7-1.2 ms a problem for the paper's 51 blocks of
+18 x 18 whatever the batch (``benchmarks/step_profile.py``), while the arithmetic is about one
+MFLOP. ``native_banded.cc`` is the same recursion as one XLA FFI call (a loop over the batch in
+one C++ function, no Python and no per-block dispatch). It is built here, the first time it is
+used, with the system's C++ compiler (``$CXX``, else ``c++``, ``g++`` or ``clang++``) against the
+XLA FFI headers that jaxlib ships (``jax.ffi.include_dir()``), for this CPU (``-march=native``),
+and kept in a cache folder (``$JAXDETUMBLE_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/jaxdetumble``
+or ``~/.cache/jaxdetumble``) under a name made of the source, jaxlib's version and the CPU's
+instruction-set flags, so a home folder shared by unlike cluster nodes holds one build per CPU.
+
+Without a compiler ``available()`` is False and says why (:func:`build_error`); then
+``linear_solver="auto"`` stays the scan and an explicit ``"native"`` is refused when the solver's
+options are made (:class:`jaxdetumble.solver.SolverOptions`). On an accelerator ``"native"`` is
+the scan (the call exists for the CPU only), as ``"fused"`` is the scan off NVIDIA GPUs.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import jax
+import numpy as np
+
+SOURCE = Path(__file__).with_name("native_banded.cc")
+_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve")  # the calls, each for float64 and float32
+_DTYPES = {np.dtype(np.float64): "f64", np.dtype(np.float32): "f32"}
+_TARGETS = [f"jaxdetumble_{kind}_{t}" for kind in _KINDS for t in _DTYPES.values()]
+FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
+
+
+def _cpu_flags() -> str:
+    """The CPU's instruction-set flags (Linux), else what the platform says about the CPU."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith(("flags", "Features")):
+                return line
+    except OSError:
+        pass
+    return platform.processor() + platform.machine()
+
+
+def cache_dir() -> Path:
+    """Where the built library is kept."""
+    env = os.environ.get("JAXDETUMBLE_NATIVE_CACHE")
+    if env:
+        return Path(env)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "jaxdetumble"
+
+
+def _compiler() -> str | None:
+    for name in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if name and shutil.which(name):
+            return shutil.which(name)
+    return None
+
+
+def _build() -> ctypes.CDLL:
+    import jaxlib
+
+    src = SOURCE.read_bytes()
+    key = hashlib.sha256(src + jaxlib.__version__.encode() + _cpu_flags().encode()
+                         + " ".join(FLAGS).encode()).hexdigest()[:16]
+    lib = cache_dir() / f"native_banded_{key}.so"
+    if not lib.exists():
+        cxx = _compiler()
+        if cxx is None:
+            raise RuntimeError("no C++ compiler found ($CXX, c++, g++, clang++)")
+        lib.parent.mkdir(parents=True, exist_ok=True)
+        # built under a temporary name and renamed, so concurrent processes never load half a file
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
+        os.close(fd)
+        cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
+        done = subprocess.run(cmd, capture_output=True, text=True)
+        if done.returncode != 0:
+            os.unlink(tmp)
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+        os.replace(tmp, lib)
+    return ctypes.CDLL(str(lib))
+
+
+@functools.cache
+def _library():
+    """``(CDLL, None)`` once built and registered, else ``(None, why)``."""
+    try:
+        lib = _build()
+        for target in _TARGETS:
+            jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, target)), platform="cpu")
+    except (OSError, RuntimeError, AttributeError) as err:
+        return None, f"{type(err).__name__}: {err}"
+    return lib, None
+
+
+def available() -> bool:
+    """Whether the native solve is built (building it the first time) and registered."""
+    return _library()[0] is not None
+
+
+def build_error() -> str | None:
+    """Why the native solve is not available (None where it is)."""
+    return _library()[1]
+
+
+def _call(kind, *args):
+    """The native call ``kind`` on ``args`` (the last the right-hand sides, whose shape and
+    dtype the solution has), the batch of a ``vmap`` passed to the one call."""
+    if not available():
+        raise RuntimeError(f"the native solve is not available: {build_error()}")
+    dtype = np.dtype(args[-1].dtype)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype={dtype} must be float32 or float64")
+    call = jax.ffi.ffi_call(f"jaxdetumble_{kind}_{_DTYPES[dtype]}", jax.ShapeDtypeStruct(args[-1].shape, dtype),
+                            vmap_method="broadcast_all")
+    return call(*(a.astype(dtype) for a in args))
+
+
+def solve_many(D, O, R):
+    """Solve ``H X = R`` (``D`` (..., n, b, b), ``O`` (..., n - 1, b, b), ``R`` (..., n, b, m);
+    float32 or float64) by the native block Cholesky on the CPU; NaN where the factorisation
+    failed. Under ``vmap`` the batch goes to the one call (``vmap_method="broadcast_all"``)."""
+    return _call("banded_solve", D, O, R)
+
+
+def least_squares_solve_many(G, A, B, d, R, D_extra=None, O_extra=None):
+    """:func:`solve_many` for ``H = J^T J + diag(d)`` given by J's block-bidiagonal rows
+    (:class:`jaxdetumble.banded.LeastSquares`: ``G`` (..., n, g, b), ``A``, ``B``
+    (..., n - 1, c, b), ``d`` (..., n, b)), plus the stored blocks ``D_extra``, ``O_extra``
+    where given (both or neither), its blocks formed inside the call."""
+    if D_extra is None:
+        return _call("least_squares_solve", G, A, B, d, R)
+    return _call("least_squares_plus_solve", G, A, B, d, D_extra, O_extra, R)

@@ -1,0 +1,304 @@
+// The block-tridiagonal Cholesky solve of jaxdetumble.banded as one XLA FFI call on the CPU
+// (linear_solver="native"; built and registered by jaxdetumble/native.py).
+//
+//   H = tridiag(O[k-1]^T, D[k], O[k]),  H X = R,  D: (n, b, b), O: (n-1, b, b), R: (n, b, m),
+//
+// with any leading batch axes (the same on every operand). The recursion is
+// jaxdetumble.banded.cholesky / cho_solve, with each diagonal factor kept as U = L^T (row-major,
+// upper) so that every inner loop runs along a contiguous row, and the coupling kept as
+// P_k = L_{k-1}^-1 O_{k-1} = M_k^T:
+//
+//   S_k = sym(D_k) - P_k^T P_k,  U_k^T U_k = S_k,
+//   y_k = U_k^-T (r_k - P_k^T y_{k-1}),  x_k = U_k^-1 (y_k - P_{k+1} x_{k+1}).
+//
+// A factorisation that meets a pivot that is not positive (or not finite) writes NaN into that
+// problem's X only, as the scan's Cholesky does; callers test X for finiteness.
+
+#include <cmath>
+#include <cstdint>
+#include <limits>
+#include <vector>
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+namespace {
+
+// U^T U = S in place (S: b x b row-major, the full symmetric matrix; U in its upper triangle).
+template <typename T>
+inline __attribute__((always_inline)) bool Cholesky(T* S, int64_t b) {
+  for (int64_t j = 0; j < b; ++j) {
+    T* Uj = S + j * b;
+    const T d = Uj[j];
+    if (!(d > T(0)) || !std::isfinite(d)) return false;
+    const T u = std::sqrt(d);
+    Uj[j] = u;
+    const T inv = T(1) / u;
+    for (int64_t i = j + 1; i < b; ++i) Uj[i] *= inv;
+    for (int64_t i = j + 1; i < b; ++i) {
+      T* Si = S + i * b;
+      const T f = Uj[i];
+      for (int64_t p = i; p < b; ++p) Si[p] -= f * Uj[p];
+    }
+  }
+  return true;
+}
+
+// X <- U^-T X (X: b x m row-major), i.e. L X' = X with L = U^T.
+template <typename T>
+inline __attribute__((always_inline)) void SolveUT(const T* U, T* X, int64_t b, int64_t m) {
+  for (int64_t j = 0; j < b; ++j) {
+    T* Xj = X + j * m;
+    const T inv = T(1) / U[j * b + j];
+    for (int64_t c = 0; c < m; ++c) Xj[c] *= inv;
+    for (int64_t i = j + 1; i < b; ++i) {
+      const T f = U[j * b + i];
+      T* Xi = X + i * m;
+      for (int64_t c = 0; c < m; ++c) Xi[c] -= f * Xj[c];
+    }
+  }
+}
+
+// X <- U^-1 X (X: b x m row-major).
+template <typename T>
+inline __attribute__((always_inline)) void SolveU(const T* U, T* X, int64_t b, int64_t m) {
+  for (int64_t i = b - 1; i >= 0; --i) {
+    T* Xi = X + i * m;
+    for (int64_t j = i + 1; j < b; ++j) {
+      const T f = U[i * b + j];
+      const T* Xj = X + j * m;
+      for (int64_t c = 0; c < m; ++c) Xi[c] -= f * Xj[c];
+    }
+    const T inv = T(1) / U[i * b + i];
+    for (int64_t c = 0; c < m; ++c) Xi[c] *= inv;
+  }
+}
+
+// One problem: false where the factorisation failed. U: n b^2, P: (n-1) b^2 workspace.
+// kB, kM: the block size and the number of right-hand sides where known when compiled (0: b, m).
+template <typename T, int64_t kB, int64_t kM>
+bool SolveOne(const T* D, const T* O, const T* R, T* X, int64_t n, int64_t b_, int64_t m_,
+              T* U, T* P) {
+  const int64_t b = kB ? kB : b_, m = kM ? kM : m_;
+  const int64_t bb = b * b, bm = b * m;
+  for (int64_t k = 0; k < n; ++k) {
+    T* Uk = U + k * bb;
+    const T* Dk = D + k * bb;
+    for (int64_t i = 0; i < b; ++i)
+      for (int64_t j = 0; j < b; ++j) Uk[i * b + j] = T(0.5) * (Dk[i * b + j] + Dk[j * b + i]);
+    if (k > 0) {
+      T* Pk = P + (k - 1) * bb;  // P_k = U_{k-1}^-T O_{k-1}
+      const T* Ok = O + (k - 1) * bb;
+      for (int64_t i = 0; i < bb; ++i) Pk[i] = Ok[i];
+      SolveUT(U + (k - 1) * bb, Pk, b, b);
+      for (int64_t r = 0; r < b; ++r) {  // S -= P^T P (the upper triangle is what is read)
+        const T* Pr = Pk + r * b;
+        for (int64_t i = 0; i < b; ++i) {
+          const T f = Pr[i];
+          T* Si = Uk + i * b;
+          for (int64_t j = i; j < b; ++j) Si[j] -= f * Pr[j];
+        }
+      }
+    }
+    if (!Cholesky(Uk, b)) return false;
+  }
+  // Forward: y_k = U_k^-T (r_k - P_k^T y_{k-1}), into X.
+  for (int64_t k = 0; k < n; ++k) {
+    T* Xk = X + k * bm;
+    const T* Rk = R + k * bm;
+    for (int64_t i = 0; i < bm; ++i) Xk[i] = Rk[i];
+    if (k > 0) {
+      const T* Pk = P + (k - 1) * bb;
+      const T* Y = X + (k - 1) * bm;
+      for (int64_t r = 0; r < b; ++r)
+        for (int64_t i = 0; i < b; ++i) {
+          const T f = Pk[r * b + i];
+          for (int64_t c = 0; c < m; ++c) Xk[i * m + c] -= f * Y[r * m + c];
+        }
+    }
+    SolveUT(U + k * bb, Xk, b, m);
+  }
+  // Backward: x_k = U_k^-1 (y_k - P_{k+1} x_{k+1}).
+  for (int64_t k = n - 1; k >= 0; --k) {
+    T* Xk = X + k * bm;
+    if (k < n - 1) {
+      const T* Pn = P + k * bb;
+      const T* Xn = X + (k + 1) * bm;
+      for (int64_t i = 0; i < b; ++i)
+        for (int64_t j = 0; j < b; ++j) {
+          const T f = Pn[i * b + j];
+          for (int64_t c = 0; c < m; ++c) Xk[i * m + c] -= f * Xn[j * m + c];
+        }
+    }
+    SolveU(U + k * bb, Xk, b, m);
+  }
+  return true;
+}
+
+template <ffi::DataType dtype>
+ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dtype> R,
+                     ffi::ResultBuffer<dtype> X) {
+  using T = ffi::NativeType<dtype>;
+  const auto dd = D.dimensions(), rd = R.dimensions();
+  const int64_t rank = dd.size();
+  if (rank < 3 || rd.size() != dd.size()) return ffi::Error::InvalidArgument("bad ranks");
+  const int64_t n = dd[rank - 3], b = dd[rank - 1], m = rd[rank - 1];
+  if (n < 1 || dd[rank - 2] != b || rd[rank - 3] != n || rd[rank - 2] != b)
+    return ffi::Error::InvalidArgument("D (..., n, b, b) and R (..., n, b, m) disagree");
+  int64_t batch = 1;
+  for (int64_t i = 0; i < rank - 3; ++i) batch *= dd[i];
+  if (O.element_count() != batch * (n - 1) * b * b)
+    return ffi::Error::InvalidArgument("O must be (..., n - 1, b, b)");
+  std::vector<T> U(n * b * b), P((n > 1 ? n - 1 : 1) * b * b);
+  const T* d = D.typed_data();
+  const T* o = O.typed_data();
+  const T* r = R.typed_data();
+  T* x = X->typed_data();
+  // The solver's blocks (18 x 18: 12 states and 6 wrench components a node) with its one or two
+  // right-hand sides compiled with the sizes known, so that the inner loops unroll.
+  auto one = SolveOne<T, 0, 0>;
+  if (b == 18 && m == 1) one = SolveOne<T, 18, 1>;
+  if (b == 18 && m == 2) one = SolveOne<T, 18, 2>;
+  for (int64_t p = 0; p < batch; ++p) {
+    T* xp = x + p * n * b * m;
+    if (!one(d + p * n * b * b, o + p * (n - 1) * b * b, r + p * n * b * m, xp, n, b, m,
+             U.data(), P.data()))
+      for (int64_t i = 0; i < n * b * m; ++i) xp[i] = std::numeric_limits<T>::quiet_NaN();
+  }
+  return ffi::Error::Success();
+}
+
+// out (+)= X^T Y for X, Y: rows x b row-major (out: b x b).
+template <typename T>
+void Gram(const T* X, const T* Y, int64_t rows, int64_t b, T* out, bool add) {
+  if (!add)
+    for (int64_t i = 0; i < b * b; ++i) out[i] = T(0);
+  for (int64_t r = 0; r < rows; ++r) {
+    const T* Xr = X + r * b;
+    const T* Yr = Y + r * b;
+    for (int64_t i = 0; i < b; ++i) {
+      const T f = Xr[i];
+      T* Oi = out + i * b;
+      for (int64_t j = 0; j < b; ++j) Oi[j] += f * Yr[j];
+    }
+  }
+}
+
+// H = J^T J + diag(d) (+ stored blocks Dx, Ox) from J's block-bidiagonal rows
+// (jaxdetumble.banded.LeastSquares):
+//   D_k = G_k^T G_k + A_k^T A_k + B_{k-1}^T B_{k-1} + diag(d_k) (+ Dx_k),  O_k = A_k^T B_k (+ Ox_k),
+// formed in the workspace and solved as above.
+template <ffi::DataType dtype>
+ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<dtype> B,
+                        ffi::Buffer<dtype> d, const ffi::Buffer<dtype>* Dx,
+                        const ffi::Buffer<dtype>* Ox, ffi::Buffer<dtype> R,
+                        ffi::ResultBuffer<dtype> X) {
+  using T = ffi::NativeType<dtype>;
+  const auto gd = G.dimensions(), ad = A.dimensions(), rd = R.dimensions();
+  const int64_t rank = gd.size();
+  if (rank < 3 || rd.size() != gd.size() || ad.size() != gd.size())
+    return ffi::Error::InvalidArgument("bad ranks");
+  const int64_t n = gd[rank - 3], g = gd[rank - 2], b = gd[rank - 1], c = ad[rank - 2],
+                m = rd[rank - 1];
+  if (n < 1 || ad[rank - 1] != b || rd[rank - 3] != n || rd[rank - 2] != b)
+    return ffi::Error::InvalidArgument("G (..., n, g, b), A (..., n-1, c, b), R (..., n, b, m)");
+  int64_t batch = 1;
+  for (int64_t i = 0; i < rank - 3; ++i) batch *= gd[i];
+  const int64_t bb = b * b;
+  if (A.element_count() != batch * (n - 1) * c * b || B.element_count() != A.element_count() ||
+      d.element_count() != batch * n * b)
+    return ffi::Error::InvalidArgument("A, B (..., n - 1, c, b) and d (..., n, b)");
+  if (Dx && (Dx->element_count() != batch * n * bb || Ox->element_count() != batch * (n - 1) * bb))
+    return ffi::Error::InvalidArgument("Dx (..., n, b, b) and Ox (..., n - 1, b, b)");
+  const int64_t nm1 = n > 1 ? n - 1 : 1;
+  std::vector<T> Dw(n * bb), Ow(nm1 * bb), U(n * bb), P(nm1 * bb);
+  auto one = SolveOne<T, 0, 0>;
+  if (b == 18 && m == 1) one = SolveOne<T, 18, 1>;
+  if (b == 18 && m == 2) one = SolveOne<T, 18, 2>;
+  for (int64_t p = 0; p < batch; ++p) {
+    const T* Gp = G.typed_data() + p * n * g * b;
+    const T* Ap = A.typed_data() + p * (n - 1) * c * b;
+    const T* Bp = B.typed_data() + p * (n - 1) * c * b;
+    const T* dp = d.typed_data() + p * n * b;
+    for (int64_t k = 0; k < n; ++k) {
+      T* Dk = Dw.data() + k * bb;
+      if (Dx) {
+        const T* src = Dx->typed_data() + (p * n + k) * bb;
+        for (int64_t i = 0; i < bb; ++i) Dk[i] = src[i];
+      }
+      Gram(Gp + k * g * b, Gp + k * g * b, g, b, Dk, Dx != nullptr);
+      if (k < n - 1) Gram(Ap + k * c * b, Ap + k * c * b, c, b, Dk, true);
+      if (k > 0) Gram(Bp + (k - 1) * c * b, Bp + (k - 1) * c * b, c, b, Dk, true);
+      for (int64_t i = 0; i < b; ++i) Dk[i * b + i] += dp[k * b + i];
+      if (k < n - 1) {
+        T* Ok = Ow.data() + k * bb;
+        if (Ox) {
+          const T* src = Ox->typed_data() + (p * (n - 1) + k) * bb;
+          for (int64_t i = 0; i < bb; ++i) Ok[i] = src[i];
+        }
+        Gram(Ap + k * c * b, Bp + k * c * b, c, b, Ok, Ox != nullptr);
+      }
+    }
+    T* xp = X->typed_data() + p * n * b * m;
+    if (!one(Dw.data(), Ow.data(), R.typed_data() + p * n * b * m, xp, n, b, m, U.data(), P.data()))
+      for (int64_t i = 0; i < n * b * m; ++i) xp[i] = std::numeric_limits<T>::quiet_NaN();
+  }
+  return ffi::Error::Success();
+}
+
+template <ffi::DataType dtype>
+ffi::Error LeastSquaresImpl(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<dtype> B,
+                            ffi::Buffer<dtype> d, ffi::Buffer<dtype> R,
+                            ffi::ResultBuffer<dtype> X) {
+  return LeastSquares<dtype>(G, A, B, d, nullptr, nullptr, R, X);
+}
+
+template <ffi::DataType dtype>
+ffi::Error LeastSquaresPlusImpl(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<dtype> B,
+                                ffi::Buffer<dtype> d, ffi::Buffer<dtype> Dx,
+                                ffi::Buffer<dtype> Ox, ffi::Buffer<dtype> R,
+                                ffi::ResultBuffer<dtype> X) {
+  return LeastSquares<dtype>(G, A, B, d, &Dx, &Ox, R, X);
+}
+
+}  // namespace
+
+#define JAXDETUMBLE_LEAST_SQUARES(name, dtype)                                    \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, LeastSquaresImpl<dtype>,                    \
+                                ffi::Ffi::Bind()                                  \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Ret<ffi::Buffer<dtype>>());
+
+JAXDETUMBLE_LEAST_SQUARES(jaxdetumble_least_squares_solve_f64, ffi::DataType::F64)
+JAXDETUMBLE_LEAST_SQUARES(jaxdetumble_least_squares_solve_f32, ffi::DataType::F32)
+
+#define JAXDETUMBLE_LEAST_SQUARES_PLUS(name, dtype)                               \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, LeastSquaresPlusImpl<dtype>,                \
+                                ffi::Ffi::Bind()                                  \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Ret<ffi::Buffer<dtype>>());
+
+JAXDETUMBLE_LEAST_SQUARES_PLUS(jaxdetumble_least_squares_plus_solve_f64, ffi::DataType::F64)
+JAXDETUMBLE_LEAST_SQUARES_PLUS(jaxdetumble_least_squares_plus_solve_f32, ffi::DataType::F32)
+
+#define JAXDETUMBLE_SOLVE(name, dtype)                                            \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, SolveImpl<dtype>,                           \
+                                ffi::Ffi::Bind()                                  \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Arg<ffi::Buffer<dtype>>()                    \
+                                    .Ret<ffi::Buffer<dtype>>());
+
+JAXDETUMBLE_SOLVE(jaxdetumble_banded_solve_f64, ffi::DataType::F64)
+JAXDETUMBLE_SOLVE(jaxdetumble_banded_solve_f32, ffi::DataType::F32)

@@ -1,0 +1,146 @@
+"""The native CPU block-tridiagonal solve (jaxdetumble/native.py, native_banded.cc) against the
+dense solve and the scan: batched shapes, both precisions, failures isolated per problem, the
+solver's results, and the messages where it cannot be built. (Its parametrised cases beside the
+other methods are in test_banded.py.)"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxdetumble as jd
+from jaxdetumble import banded, native, solver
+
+pytestmark = pytest.mark.skipif(not native.available() or jax.default_backend() != "cpu",
+                                reason=f"native solve not built here: {native.build_error()}")
+
+
+def _problems(B, n, b, m, seed, dtype=np.float64):
+    """B random symmetric positive definite block-tridiagonal matrices (as J^T J + I of a
+    block-bidiagonal J) and right-hand sides."""
+    rng = np.random.default_rng(seed)
+    G, A, C = rng.normal(size=(B, n, b + 2, b)), rng.normal(size=(B, n - 1, 3, b)), rng.normal(size=(B, n - 1, 3, b))
+    gram = lambda X, Y: np.einsum("...ci,...cj->...ij", X, Y)
+    D = gram(G, G) + np.eye(b)
+    D[:, :-1] += gram(A, A)
+    D[:, 1:] += gram(C, C)
+    O = gram(A, C)
+    R = rng.normal(size=(B, n, b, m))
+    return tuple(jnp.asarray(a, dtype) for a in (D, O, R))
+
+
+_native = jax.jit(jax.vmap(native.solve_many))
+_scan = jax.jit(jax.vmap(lambda D, O, R: banded.solve_many(D, O, R, "scan")))
+
+
+@pytest.mark.parametrize("n, b, m", [(51, 18, 1), (51, 18, 2), (9, 5, 3), (1, 4, 1), (2, 18, 2)])
+def test_batch_matches_dense_solves(n, b, m):
+    """The sizes compiled in (b = 18 with one or two right-hand sides) and the general loop."""
+    D, O, R = _problems(3, n, b, m, seed=n + b + m)
+    X = np.asarray(_native(D, O, R))
+    for p in range(3):
+        H = np.asarray(banded.to_dense(D[p], O[p]))
+        ref = np.linalg.solve(H, np.asarray(R[p]).reshape(n * b, m))
+        np.testing.assert_allclose(X[p].reshape(n * b, m), ref, rtol=1e-11, atol=1e-12 * np.abs(ref).max())
+
+
+def test_float32_and_the_scan():
+    D, O, R = _problems(4, 20, 18, 2, seed=7)
+    X64 = np.asarray(_native(D, O, R))
+    np.testing.assert_allclose(X64, np.asarray(_scan(D, O, R)), rtol=1e-11, atol=1e-13)
+    X32 = _native(*(a.astype(jnp.float32) for a in (D, O, R)))
+    assert X32.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(X32), X64, rtol=2e-3, atol=2e-4 * np.abs(X64).max())
+
+
+def test_lower_triangle_and_symmetrised_input_as_the_scan():
+    """The scan's Cholesky factors the symmetric part of D (jnp.linalg.cholesky); so does this."""
+    D, O, R = _problems(2, 6, 5, 1, seed=3)
+    skew = jnp.asarray(np.random.default_rng(0).normal(size=D.shape))
+    D2 = D + 1e-3 * (skew - jnp.swapaxes(skew, -1, -2))
+    np.testing.assert_allclose(np.asarray(_native(D2, O, R)), np.asarray(_native(D, O, R)), rtol=1e-13)
+    np.testing.assert_allclose(np.asarray(_native(D2, O, R)), np.asarray(_scan(D2, O, R)), rtol=1e-11)
+
+
+def test_a_failed_factorisation_stays_in_its_problem():
+    D, O, R = _problems(4, 12, 18, 2, seed=11)
+    bad = D.at[2, 5].set(-jnp.eye(18))  # problem 2 indefinite at block 5
+    X, X_ok = np.asarray(_native(bad, O, R)), np.asarray(_native(D, O, R))
+    assert np.isnan(X[2]).all()
+    np.testing.assert_array_equal(np.delete(X, 2, axis=0), np.delete(X_ok, 2, axis=0))
+    x, ok = banded.solve(bad[2], O[2], R[2, ..., 0], "native")
+    assert not bool(ok) and np.isnan(np.asarray(x)).all()
+    # a non-finite entry fails its problem too, never the batch
+    X = np.asarray(_native(D.at[0, 0, 0, 0].set(jnp.nan), O, R))
+    assert np.isnan(X[0]).all() and np.isfinite(X[1:]).all()
+
+
+@pytest.mark.parametrize("extra", [False, True])
+@pytest.mark.parametrize("n, g, c, b, m", [(51, 6, 12, 18, 2), (51, 6, 12, 18, 1), (7, 3, 4, 5, 1), (1, 20, 3, 4, 2)])
+def test_least_squares_from_rows_matches_the_formed_blocks(n, g, c, b, m, extra):
+    """H = J^T J + diag(d) (+ stored blocks) formed inside the call from J's rows
+    (banded.LeastSquares) against the same matrix formed by XLA and solved densely."""
+    rng = np.random.default_rng(n + g + m)
+    f = lambda *shape: jnp.asarray(rng.normal(size=(2, *shape)))
+    G, A, B, R = f(n, g, b), f(n - 1, c, b), f(n - 1, c, b), f(n, b, m)
+    d = jnp.asarray(rng.uniform(0.5, 1.0, size=(2, n, b)))
+    Dx = Ox = None
+    if extra:  # a symmetric (indefinite) D part and an O part, small enough to keep H definite
+        S = f(n, b, b)
+        Dx, Ox = 0.05 * (S + jnp.swapaxes(S, -1, -2)), 0.05 * f(n - 1, b, b)
+    H = jax.vmap(banded.LeastSquares)(G, A, B, d, Dx, Ox)
+    X = np.asarray(jax.jit(jax.vmap(lambda H, R: banded.least_squares_solve_many(H, R, "native")))(H, R))
+    for p in range(2):
+        Dp, Op = jax.tree.map(lambda a: a[p], H).blocks()
+        Hd = np.asarray(banded.to_dense(Dp, Op))
+        ref = np.linalg.solve(Hd, np.asarray(R[p]).reshape(n * b, m))
+        np.testing.assert_allclose(X[p].reshape(n * b, m), ref, rtol=1e-10, atol=1e-11 * np.abs(ref).max())
+
+
+def test_least_squares_failure_stays_in_its_problem():
+    rng = np.random.default_rng(5)
+    G, A, B = (jnp.asarray(rng.normal(size=s)) for s in ((3, 8, 6, 18), (3, 7, 12, 18), (3, 7, 12, 18)))
+    d = jnp.ones((3, 8, 18)).at[1, 4, 2].set(-1e6)  # problem 1 indefinite
+    X = np.asarray(jax.vmap(native.least_squares_solve_many)(G, A, B, d, jnp.ones((3, 8, 18, 1))))
+    assert np.isnan(X[1]).all() and np.isfinite(X[[0, 2]]).all()
+
+
+def test_auto_is_native_on_the_cpu():
+    assert banded.resolve_method("auto") == "native"
+    assert banded.resolve_method("native") == "native"
+
+
+def test_solver_on_native_matches_the_scan():
+    """The paper scenario solved with either solve: the same optimum and the same path (the
+    step's linear algebra differs only by rounding)."""
+    sc = jd.load_scenario("paper")
+    for algorithm in ("augmented-lagrangian", "sqp"):
+        a = jd.solve(sc, options=solver.SolverOptions(algorithm=algorithm, linear_solver="native"))
+        b = jd.solve(sc, options=solver.SolverOptions(algorithm=algorithm, linear_solver="scan"))
+        assert bool(a.converged) and bool(b.converged), algorithm
+        assert abs(float(a.cost) - float(b.cost)) <= 1e-9 * abs(float(b.cost)), algorithm
+        assert abs(int(a.stats.gn_iterations) - int(b.stats.gn_iterations)) <= 1, algorithm
+        np.testing.assert_allclose(np.asarray(a.states), np.asarray(b.states), rtol=1e-6, atol=1e-8)
+
+
+def test_unavailable_native_is_refused_clearly(monkeypatch):
+    monkeypatch.setattr(native, "_library", lambda: (None, "RuntimeError: no C++ compiler found"))
+    with pytest.raises(ValueError, match="linear_solver='native' is not available here: .*no C"):
+        solver.SolverOptions(linear_solver="native")
+    assert banded.resolve_method("auto") == "scan"
+    with pytest.raises(RuntimeError, match="not available"):
+        native.solve_many(*_problems(1, 2, 3, 1, 0))
+
+
+def test_build_without_a_compiler_says_so(monkeypatch, tmp_path):
+    monkeypatch.setenv("JAXDETUMBLE_NATIVE_CACHE", str(tmp_path))
+    monkeypatch.setenv("CXX", "")
+    monkeypatch.setenv("PATH", str(tmp_path))  # no c++, g++ or clang++
+    with pytest.raises(RuntimeError, match="no C\\+\\+ compiler"):
+        native._build()
+    monkeypatch.setenv("PATH", "/usr/bin:/bin")
+    monkeypatch.setenv("CXX", "false")  # a "compiler" that fails: its command is named
+    if native._compiler() and native._compiler().endswith("false"):
+        with pytest.raises(RuntimeError, match="false .* failed"):
+            native._build()
+    assert not list(tmp_path.glob("*.so"))  # nothing half-built left behind
