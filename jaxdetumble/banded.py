@@ -26,7 +26,7 @@ and a corner scalar ``c``). Three solvers, all O(n b^3):
   inverse factors; a solve is one kernel launch. Elsewhere it is the scan.
 - ``"native"`` (:mod:`jaxdetumble.native`): the sequential block Cholesky as native code on the
   CPU, one XLA FFI call for the whole batch, built the first time with the system's C++ compiler.
-  On an accelerator it is the scan.
+  On an accelerator, and for blocks wider than ``native.MAX_BLOCK``, it is the scan.
 
 A failed factorisation (the matrix is not positive definite) shows up as non-finite entries,
 which callers test for.
@@ -238,7 +238,7 @@ def least_squares_solve_many(H: LeastSquares, R, method="scan", kernel=None, ref
     resolved = resolve_method(method)
     if resolved == "fused" and H.D_extra is None:
         return _fused(kernel, (H.G, H.A, H.B, H.d, R), refine, least_squares=True)
-    if resolved == "native" and jax.default_backend() == "cpu":
+    if resolved == "native" and _native_fits(H.G.shape[-1], R.shape[-1]):
         from jaxdetumble import native
 
         return native.least_squares_solve_many(H.G, H.A, H.B, H.d, R, H.D_extra, H.O_extra)
@@ -252,6 +252,14 @@ def _fused(kernel, args, refine, least_squares=False):
 
     flag = () if refine is None else (refine,)
     return fused_solver(kernel, least_squares=least_squares, flagged=bool(flag))(*args, *flag)
+
+
+def _native_fits(b, m):
+    """Whether ``"native"`` runs the C++ (on the CPU, blocks and right-hand sides at most
+    ``native.MAX_BLOCK`` wide) rather than the scan."""
+    from jaxdetumble import native
+
+    return jax.default_backend() == "cpu" and max(b, m) <= native.MAX_BLOCK
 
 
 def resolve_method(method):
@@ -290,7 +298,7 @@ def solve_many(D, O, R, method="scan", kernel=None, refine=None):
         return _lanes(D, O, R)
     if method == "fused":
         return _fused(kernel, (D, O, R), refine)
-    if method == "native" and jax.default_backend() == "cpu":
+    if method == "native" and _native_fits(D.shape[-1], R.shape[-1]):
         from jaxdetumble import native
 
         return native.solve_many(D, O, R)

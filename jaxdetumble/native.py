@@ -37,6 +37,7 @@ _KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve")  # 
 _DTYPES = {np.dtype(np.float64): "f64", np.dtype(np.float32): "f32"}
 _TARGETS = [f"jaxdetumble_{kind}_{t}" for kind in _KINDS for t in _DTYPES.values()]
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
+MAX_BLOCK = 64  # the widest block (and most right-hand sides) the C++ takes (kMaxB); else the scan
 
 
 def _cpu_flags() -> str:

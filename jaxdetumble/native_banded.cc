@@ -45,18 +45,45 @@ inline __attribute__((always_inline)) bool Cholesky(T* S, int64_t b) {
   return true;
 }
 
-// X <- U^-T X (X: b x m row-major), i.e. L X' = X with L = U^T.
-template <typename T>
-inline __attribute__((always_inline)) void SolveUT(const T* U, T* X, int64_t b, int64_t m) {
-  for (int64_t j = 0; j < b; ++j) {
-    T* Xj = X + j * m;
-    const T inv = T(1) / U[j * b + j];
-    for (int64_t c = 0; c < m; ++c) Xj[c] *= inv;
-    for (int64_t i = j + 1; i < b; ++i) {
+// The most columns a block may have (the generic, not compiled-in, sizes); jaxdetumble/native.py
+// sends larger blocks to the scan.
+constexpr int64_t kMaxB = 64;
+
+// X <- U^-T X (X: b x w row-major), i.e. L X' = X with L = U^T: row by row, each row accumulated
+// in registers from the rows above it (kW: w where known when compiled, else 0).
+template <typename T, int64_t kW>
+inline __attribute__((always_inline)) void SolveUT(const T* U, T* X, int64_t b, int64_t w_) {
+  const int64_t w = kW ? kW : w_;
+  for (int64_t i = 0; i < b; ++i) {
+    T acc[kW ? kW : kMaxB];
+    T* Xi = X + i * w;
+    for (int64_t c = 0; c < w; ++c) acc[c] = Xi[c];
+    for (int64_t j = 0; j < i; ++j) {
       const T f = U[j * b + i];
-      T* Xi = X + i * m;
-      for (int64_t c = 0; c < m; ++c) Xi[c] -= f * Xj[c];
+      const T* Xj = X + j * w;
+      for (int64_t c = 0; c < w; ++c) acc[c] -= f * Xj[c];
     }
+    const T inv = T(1) / U[i * b + i];
+    for (int64_t c = 0; c < w; ++c) Xi[c] = acc[c] * inv;
+  }
+}
+
+// out (+)= sign X^T Y for X: rows x b and Y: rows x w row-major (out: b x w), each row of out
+// accumulated in registers.
+template <typename T, int64_t kW>
+inline __attribute__((always_inline)) void Gram(const T* X, const T* Y, int64_t rows, int64_t b,
+                                                int64_t w_, T* out, T sign, bool add) {
+  const int64_t w = kW ? kW : w_;
+  for (int64_t i = 0; i < b; ++i) {
+    T acc[kW ? kW : kMaxB];
+    T* Oi = out + i * w;
+    for (int64_t c = 0; c < w; ++c) acc[c] = add ? Oi[c] : T(0);
+    for (int64_t r = 0; r < rows; ++r) {
+      const T f = sign * X[r * b + i];
+      const T* Yr = Y + r * w;
+      for (int64_t c = 0; c < w; ++c) acc[c] += f * Yr[c];
+    }
+    for (int64_t c = 0; c < w; ++c) Oi[c] = acc[c];
   }
 }
 
@@ -91,15 +118,8 @@ bool SolveOne(const T* D, const T* O, const T* R, T* X, int64_t n, int64_t b_, i
       T* Pk = P + (k - 1) * bb;  // P_k = U_{k-1}^-T O_{k-1}
       const T* Ok = O + (k - 1) * bb;
       for (int64_t i = 0; i < bb; ++i) Pk[i] = Ok[i];
-      SolveUT(U + (k - 1) * bb, Pk, b, b);
-      for (int64_t r = 0; r < b; ++r) {  // S -= P^T P (the upper triangle is what is read)
-        const T* Pr = Pk + r * b;
-        for (int64_t i = 0; i < b; ++i) {
-          const T f = Pr[i];
-          T* Si = Uk + i * b;
-          for (int64_t j = i; j < b; ++j) Si[j] -= f * Pr[j];
-        }
-      }
+      SolveUT<T, kB>(U + (k - 1) * bb, Pk, b, b);
+      Gram<T, kB>(Pk, Pk, b, b, b, Uk, T(-1), true);  // S -= P^T P
     }
     if (!Cholesky(Uk, b)) return false;
   }
@@ -117,7 +137,7 @@ bool SolveOne(const T* D, const T* O, const T* R, T* X, int64_t n, int64_t b_, i
           for (int64_t c = 0; c < m; ++c) Xk[i * m + c] -= f * Y[r * m + c];
         }
     }
-    SolveUT(U + k * bb, Xk, b, m);
+    SolveUT<T, kM>(U + k * bb, Xk, b, m);
   }
   // Backward: x_k = U_k^-1 (y_k - P_{k+1} x_{k+1}).
   for (int64_t k = n - 1; k >= 0; --k) {
@@ -150,6 +170,7 @@ ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dty
   for (int64_t i = 0; i < rank - 3; ++i) batch *= dd[i];
   if (O.element_count() != batch * (n - 1) * b * b)
     return ffi::Error::InvalidArgument("O must be (..., n - 1, b, b)");
+  if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
   std::vector<T> U(n * b * b), P((n > 1 ? n - 1 : 1) * b * b);
   const T* d = D.typed_data();
   const T* o = O.typed_data();
@@ -169,18 +190,24 @@ ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dty
   return ffi::Error::Success();
 }
 
-// out (+)= X^T Y for X, Y: rows x b row-major (out: b x b).
-template <typename T>
-void Gram(const T* X, const T* Y, int64_t rows, int64_t b, T* out, bool add) {
-  if (!add)
-    for (int64_t i = 0; i < b * b; ++i) out[i] = T(0);
-  for (int64_t r = 0; r < rows; ++r) {
-    const T* Xr = X + r * b;
-    const T* Yr = Y + r * b;
-    for (int64_t i = 0; i < b; ++i) {
-      const T f = Xr[i];
-      T* Oi = out + i * b;
-      for (int64_t j = 0; j < b; ++j) Oi[j] += f * Yr[j];
+// One problem's blocks of H = J^T J + diag(d) (+ Dx, Ox) into D (n b^2) and O ((n-1) b^2).
+template <typename T, int64_t kB>
+void FormBlocks(const T* G, const T* A, const T* B, const T* d, const T* Dx, const T* Ox,
+                int64_t n, int64_t g, int64_t c, int64_t b_, T* D, T* O) {
+  const int64_t b = kB ? kB : b_, bb = b * b;
+  for (int64_t k = 0; k < n; ++k) {
+    T* Dk = D + k * bb;
+    if (Dx)
+      for (int64_t i = 0; i < bb; ++i) Dk[i] = Dx[k * bb + i];
+    Gram<T, kB>(G + k * g * b, G + k * g * b, g, b, b, Dk, T(1), Dx != nullptr);
+    if (k < n - 1) Gram<T, kB>(A + k * c * b, A + k * c * b, c, b, b, Dk, T(1), true);
+    if (k > 0) Gram<T, kB>(B + (k - 1) * c * b, B + (k - 1) * c * b, c, b, b, Dk, T(1), true);
+    for (int64_t i = 0; i < b; ++i) Dk[i * b + i] += d[k * b + i];
+    if (k < n - 1) {
+      T* Ok = O + k * bb;
+      if (Ox)
+        for (int64_t i = 0; i < bb; ++i) Ok[i] = Ox[k * bb + i];
+      Gram<T, kB>(A + k * c * b, B + k * c * b, c, b, b, Ok, T(1), Ox != nullptr);
     }
   }
 }
@@ -211,35 +238,20 @@ ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<
     return ffi::Error::InvalidArgument("A, B (..., n - 1, c, b) and d (..., n, b)");
   if (Dx && (Dx->element_count() != batch * n * bb || Ox->element_count() != batch * (n - 1) * bb))
     return ffi::Error::InvalidArgument("Dx (..., n, b, b) and Ox (..., n - 1, b, b)");
+  if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
   const int64_t nm1 = n > 1 ? n - 1 : 1;
   std::vector<T> Dw(n * bb), Ow(nm1 * bb), U(n * bb), P(nm1 * bb);
   auto one = SolveOne<T, 0, 0>;
   if (b == 18 && m == 1) one = SolveOne<T, 18, 1>;
   if (b == 18 && m == 2) one = SolveOne<T, 18, 2>;
+  const bool known = b == 18;
   for (int64_t p = 0; p < batch; ++p) {
-    const T* Gp = G.typed_data() + p * n * g * b;
-    const T* Ap = A.typed_data() + p * (n - 1) * c * b;
-    const T* Bp = B.typed_data() + p * (n - 1) * c * b;
-    const T* dp = d.typed_data() + p * n * b;
-    for (int64_t k = 0; k < n; ++k) {
-      T* Dk = Dw.data() + k * bb;
-      if (Dx) {
-        const T* src = Dx->typed_data() + (p * n + k) * bb;
-        for (int64_t i = 0; i < bb; ++i) Dk[i] = src[i];
-      }
-      Gram(Gp + k * g * b, Gp + k * g * b, g, b, Dk, Dx != nullptr);
-      if (k < n - 1) Gram(Ap + k * c * b, Ap + k * c * b, c, b, Dk, true);
-      if (k > 0) Gram(Bp + (k - 1) * c * b, Bp + (k - 1) * c * b, c, b, Dk, true);
-      for (int64_t i = 0; i < b; ++i) Dk[i * b + i] += dp[k * b + i];
-      if (k < n - 1) {
-        T* Ok = Ow.data() + k * bb;
-        if (Ox) {
-          const T* src = Ox->typed_data() + (p * (n - 1) + k) * bb;
-          for (int64_t i = 0; i < bb; ++i) Ok[i] = src[i];
-        }
-        Gram(Ap + k * c * b, Bp + k * c * b, c, b, Ok, Ox != nullptr);
-      }
-    }
+    const T* Dxp = Dx ? Dx->typed_data() + p * n * bb : nullptr;
+    const T* Oxp = Ox ? Ox->typed_data() + p * (n - 1) * bb : nullptr;
+    auto form = known ? FormBlocks<T, 18> : FormBlocks<T, 0>;
+    form(G.typed_data() + p * n * g * b, A.typed_data() + p * (n - 1) * c * b,
+         B.typed_data() + p * (n - 1) * c * b, d.typed_data() + p * n * b, Dxp, Oxp, n, g, c, b,
+         Dw.data(), Ow.data());
     T* xp = X->typed_data() + p * n * b * m;
     if (!one(Dw.data(), Ow.data(), R.typed_data() + p * n * b * m, xp, n, b, m, U.data(), P.data()))
       for (int64_t i = 0; i < n * b * m; ++i) xp[i] = std::numeric_limits<T>::quiet_NaN();

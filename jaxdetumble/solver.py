@@ -28,7 +28,8 @@ with ``l == u`` and are simply held fixed).
   Gauss-Newton after an exact step is rejected.
 - All matrices are block tridiagonal (bordered when T is free), factorised by
   :mod:`jaxdetumble.banded` in time linear in the number of nodes (``linear_solver``: the
-  sequential block Cholesky, as one fused kernel on an NVIDIA GPU, or block cyclic reduction).
+  sequential block Cholesky, as one fused kernel on an NVIDIA GPU, as native code on the CPU, or
+  block cyclic reduction).
 
 Converged means ``max |c| <= constraint_tol`` (SI units), the bounds hold (strictly, by
 construction), and the KKT error of the original problem -- Lagrangian gradient
@@ -126,9 +127,12 @@ class SolverOptions:
     # the H200 a step of 1000 problems 8 against 12 ms), "lanes", the block Cholesky with the
     # batch as the vector-lane axis under vmap (slower on the CPU and the H200), "fused", the
     # block Cholesky as one Pallas kernel on an NVIDIA GPU (jaxdetumble/banded_kernel.py; the
-    # scan elsewhere), or "auto" (the default): "fused" where a GPU is JAX's default backend,
-    # else "scan" (H100: a step for one problem 1.28 against 7.41 ms, the B = 10,000 queue 2061
-    # against 1282 solved/s).
+    # scan elsewhere), "native", the block Cholesky as C++ through XLA's FFI on the CPU
+    # (jaxdetumble/native.py, built on first use; the scan on accelerators), or "auto" (the
+    # default): "fused" where a GPU is JAX's default backend, "native" on the CPU where it
+    # builds, else "scan" (H100: a step for one problem 1.28 against 7.41 ms with the scan, the
+    # B = 10,000 queue 2061 against 1282 solved/s; the CPU's map schedule about 1.5x the scan's
+    # solved/s, benchmarks/RESULTS.md session 29).
     linear_solver: str = "auto"
     # The fused kernel's warps a program (1, 2, 4 or 8) and its step of iterative refinement (the
     # kernel only); the defaults and the measurements behind them are banded_kernel's
