@@ -151,8 +151,9 @@ class SolverOptions:
     # scaled (H100, B = 10,000: 13.0 steps a problem and 9434 solved/s against 14.5 and 9032).
     kernel_equilibrate: bool = banded_kernel.EQUILIBRATE
     # Gauss-Newton on the fused kernel: the kernel forms the blocks from the Jacobian's rows in
-    # registers (banded.LeastSquares), so they never pass through global memory (False: the
-    # blocks are formed by XLA and stored, as for the exact Hessian).
+    # registers (banded.LeastSquares), so they never pass through global memory; on the native
+    # CPU solve the call forms them from the rows for every Hessian and algorithm, the curvature
+    # added as stored blocks (False: the blocks are formed by XLA and stored).
     kernel_least_squares: bool = True
     # "auto": Gauss-Newton, and the exact Hessian once this many consecutive full steps each
     # removed less than half of the KKT error (back to Gauss-Newton after a rejected step).
@@ -337,25 +338,27 @@ def _gradient(nlp: NLP, d, lam, rho):
     return gZ, gT + nlp.w1 * nlp.T_scale / nlp.cost_scale
 
 
-def _least_squares(opts: SolverOptions, d):
-    """Whether the step's matrix goes to the solve as J's rows (:class:`banded.LeastSquares`):
-    Gauss-Newton with the node model, on the fused kernel or the native CPU solve, which then
-    form the blocks themselves (the kernel in registers, never storing them). Elsewhere the
-    blocks are formed by the model's ``normal`` and masked. ``kernel_least_squares=False``: the
-    blocks formed by XLA and stored for either."""
-    return (opts.kernel_least_squares and opts.hessian == "gauss-newton" and hasattr(d, "factors")
-            and banded.resolve_method(opts.linear_solver) in ("fused", "native"))
+def _least_squares(opts: SolverOptions, d, curvature: bool) -> bool:
+    """Whether the step's matrix goes to the solve as J's rows (:class:`banded.LeastSquares`),
+    with the curvature (``curvature``: the exact Hessian's terms, or the SQP's) as stored blocks
+    added to it: on the native CPU solve always, on the fused kernel for Gauss-Newton alone (it
+    takes no stored blocks); either forms ``J^T J`` itself, the kernel in registers without
+    storing it. The node model only; ``kernel_least_squares=False``: the blocks formed by XLA
+    and stored, as elsewhere."""
+    method = banded.resolve_method(opts.linear_solver)
+    return (opts.kernel_least_squares and hasattr(d, "factors")
+            and (method == "native" or (method == "fused" and not curvature)))
 
 
 def _hessian(nlp: NLP, opts: SolverOptions, d, Z, zT, lam, rho, exact):
-    """Gauss-Newton Hessian of Phi as block-tridiagonal D, O and the T border; plus the
-    curvature terms (the exact Hessian) for hessian="exact", or for "auto" where ``exact``."""
+    """Gauss-Newton Hessian of Phi as block-tridiagonal D, O and the T border, and the
+    curvature terms (the exact Hessian) for hessian="exact", or for "auto" where ``exact``
+    (zero elsewhere), as ``(gn, curv)``; ``curv`` None for hessian="gauss-newton"."""
     gn = d.normal(rho)
     if opts.hessian == "gauss-newton":
-        return gn
+        return gn, None
     ops = (nlp, Z, zT, d.r, lam + rho * d.c)
-    curv = _curvature(ops) if opts.hessian == "exact" else _gated_curvature(exact, ops)
-    return tuple(a + b for a, b in zip(gn, curv))
+    return gn, _curvature(ops) if opts.hessian == "exact" else _gated_curvature(exact, ops)
 
 
 def _curvature(ops):
@@ -590,13 +593,15 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
 
     # Damped primal-dual Newton step on the barrier problem.
     gZ, gT = _gradient(nlp, d, lam, rho)
-    D, O, e, cTT = _hessian(nlp, opts, d, s.Z.z, s.T.z, lam, rho, exact)
+    gn, curv = _hessian(nlp, opts, d, s.Z.z, s.T.z, lam, rho, exact)
+    D, O, e, cTT = gn if curv is None else tuple(a + b for a, b in zip(gn, curv))
     sig_Z = _sigma(s.Z, lZ, uZ)
     fixed = (uZ <= lZ).astype(D.dtype)
     free = 1.0 - fixed
     diag = sig_Z[0] + sig_Z[1] + s.mu * free + fixed
-    if _least_squares(opts, d):  # the fused kernel forms the blocks from J's rows itself
-        Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag), None
+    if _least_squares(opts, d, curv is not None):  # the solve forms J^T J from J's rows itself
+        extra = () if curv is None else _masked_blocks(curv[0], curv[1], jnp.zeros_like(diag), free)
+        Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag, *extra), None
     else:
         Dm, Om = _masked_blocks(D, O, diag, free)
     bgZ = _barrier_gradient(s.Z, gZ, lZ, uZ, beta)

@@ -96,14 +96,6 @@ def regularisation(nlp: NLP, opts) -> jax.Array:
     return opts.sqp_rho * jnp.maximum(1.0, objective_curvature(nlp) / CURVATURE_REF)
 
 
-def _by_rows(opts, d) -> bool:
-    """Whether the step's matrix goes to the native CPU solve as J's rows plus the curvature's
-    stored blocks (:class:`banded.LeastSquares`; the node model only, ``kernel_least_squares``)
-    instead of XLA forming and storing ``J^T J`` (session 29: a step 0.2 ms a problem less)."""
-    return (opts.kernel_least_squares and hasattr(d, "factors")
-            and banded.resolve_method(opts.linear_solver) == "native")
-
-
 def _linearised_defects(d, dZ, dT):
     """``c + J dz`` per interval, for either model form (:mod:`jaxdetumble.local_model`)."""
     if hasattr(d, "A"):  # NodeModel: J = [A_k, B_k, t_k]
@@ -175,7 +167,7 @@ def step(nlp: NLP, opts, s):
     fixed = (uZ <= lZ).astype(D.dtype)
     free = 1.0 - fixed
     diag = sig_Z[0] + sig_Z[1] + s.mu * free + fixed
-    if _by_rows(opts, d):  # J^T J formed in the native call, the curvature added as stored blocks
+    if S._least_squares(opts, d, curvature=True):  # J^T J formed in the native call
         Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag,
                                      *S._masked_blocks(cD, cO, jnp.zeros_like(diag), free)), None
     else:
