@@ -276,41 +276,11 @@ ffi::Error LeastSquaresPlusImpl(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi:
 
 }  // namespace
 
-#define JAXDETUMBLE_LEAST_SQUARES(name, dtype)                                    \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, LeastSquaresImpl<dtype>,                    \
-                                ffi::Ffi::Bind()                                  \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Ret<ffi::Buffer<dtype>>());
+// The handlers, each binding deduced from its implementation's signature.
+#define JAXDETUMBLE_HANDLERS(kind, impl)                                              \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_##kind##_f64, impl<ffi::DataType::F64>); \
+  XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_##kind##_f32, impl<ffi::DataType::F32>);
 
-JAXDETUMBLE_LEAST_SQUARES(jaxdetumble_least_squares_solve_f64, ffi::DataType::F64)
-JAXDETUMBLE_LEAST_SQUARES(jaxdetumble_least_squares_solve_f32, ffi::DataType::F32)
-
-#define JAXDETUMBLE_LEAST_SQUARES_PLUS(name, dtype)                               \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, LeastSquaresPlusImpl<dtype>,                \
-                                ffi::Ffi::Bind()                                  \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Ret<ffi::Buffer<dtype>>());
-
-JAXDETUMBLE_LEAST_SQUARES_PLUS(jaxdetumble_least_squares_plus_solve_f64, ffi::DataType::F64)
-JAXDETUMBLE_LEAST_SQUARES_PLUS(jaxdetumble_least_squares_plus_solve_f32, ffi::DataType::F32)
-
-#define JAXDETUMBLE_SOLVE(name, dtype)                                            \
-  XLA_FFI_DEFINE_HANDLER_SYMBOL(name, SolveImpl<dtype>,                           \
-                                ffi::Ffi::Bind()                                  \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Arg<ffi::Buffer<dtype>>()                    \
-                                    .Ret<ffi::Buffer<dtype>>());
-
-JAXDETUMBLE_SOLVE(jaxdetumble_banded_solve_f64, ffi::DataType::F64)
-JAXDETUMBLE_SOLVE(jaxdetumble_banded_solve_f32, ffi::DataType::F32)
+JAXDETUMBLE_HANDLERS(banded_solve, SolveImpl)
+JAXDETUMBLE_HANDLERS(least_squares_solve, LeastSquaresImpl)
+JAXDETUMBLE_HANDLERS(least_squares_plus_solve, LeastSquaresPlusImpl)
