@@ -6,7 +6,7 @@ The Gauss-Newton normal matrix of a collocation NLP couples only neighbouring no
     H = tridiag(O[k-1]^T, D[k], O[k]),   D: (n, b, b),  O: (n - 1, b, b)  (O[k] = H[k, k+1])
 
 A free final time adds one global variable coupled to every block (a border column ``e``: (n, b)
-and a corner scalar ``c``). Three solvers, all O(n b^3):
+and a corner scalar ``c``). The solvers, all O(n b^3):
 
 - ``"scan"`` (the default; :func:`cholesky`, :func:`cho_solve`): the sequential block Cholesky,
   three ``lax.scan`` recursions of ``n`` dependent steps (factor, forward, backward).
@@ -283,10 +283,11 @@ def resolve_method(method):
 def solve_many(D, O, R, method="scan", kernel=None, refine=None):
     """Solve H X = R for R: (n, b, m) by the sequential block Cholesky (``"scan"``), block
     cyclic reduction (``"cyclic"``), under ``vmap`` the block Cholesky with the batch as the
-    vector-lane axis (``"lanes"``: :func:`lane_solve`), or the same as one fused GPU kernel
-    (``"fused"``: :mod:`jaxdetumble.banded_kernel`; the scan where there is no NVIDIA GPU);
-    ``"auto"``: ``"fused"`` where a GPU is JAX's default backend, else ``"scan"`` (H100,
-    2026-12-15: the fused kernel's step for one problem 1.28 against 7.41 ms, the B = 10,000
+    vector-lane axis (``"lanes"``: :func:`lane_solve`), the same as one fused GPU kernel
+    (``"fused"``: :mod:`jaxdetumble.banded_kernel`; the scan where there is no NVIDIA GPU), or as
+    C++ on the CPU (``"native"``: :mod:`jaxdetumble.native`; the scan elsewhere);
+    ``"auto"``: ``"fused"`` where a GPU is JAX's default backend, ``"native"`` on the CPU where it
+    builds, else ``"scan"`` (H100, 2026-12-15: the fused kernel's step for one problem 1.28 against 7.41 ms, the B = 10,000
     queue 2061 against 1282 solved/s; benchmarks/RESULTS.md). ``kernel``: the fused kernel's
     variant (``banded_kernel.KernelOptions``; None: the defaults); ``refine``: a boolean scalar
     (per problem under ``vmap``), whether the fused kernel takes its step of iterative
