@@ -33,7 +33,8 @@ import jax
 import numpy as np
 
 SOURCE = Path(__file__).with_name("native_banded.cc")
-_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve")  # the calls, each for float64 and float32
+# the calls, each for float64 and float32
+_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve")
 _DTYPES = {np.dtype(np.float64): "f64", np.dtype(np.float32): "f32"}
 _TARGETS = [f"jaxdetumble_{kind}_{t}" for kind in _KINDS for t in _DTYPES.values()]
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
@@ -78,15 +79,16 @@ def _build() -> ctypes.CDLL:
         if cxx is None:
             raise RuntimeError("no C++ compiler found ($CXX, c++, g++, clang++)")
         lib.parent.mkdir(parents=True, exist_ok=True)
-        # built under a temporary name and renamed, so concurrent processes never load half a file
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=lib.parent)
-        os.close(fd)
-        cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(SOURCE), "-o", tmp]
-        done = subprocess.run(cmd, capture_output=True, text=True)
-        if done.returncode != 0:
-            os.unlink(tmp)
-            raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
-        os.replace(tmp, lib)
+        # Built from the bytes the key was made of (a copy, so an edited source cannot slip in),
+        # under a temporary name and renamed, so concurrent processes never load half a file.
+        with tempfile.TemporaryDirectory(dir=lib.parent) as work:
+            cc, tmp = Path(work) / SOURCE.name, Path(work) / lib.name
+            cc.write_bytes(src)
+            cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(cc), "-o", str(tmp)]
+            done = subprocess.run(cmd, capture_output=True, text=True)
+            if done.returncode != 0:
+                raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
+            os.replace(tmp, lib)
     return ctypes.CDLL(str(lib))
 
 
@@ -120,8 +122,8 @@ def _call(kind, *args):
     dtype = np.dtype(args[-1].dtype)
     if dtype not in _DTYPES:
         raise ValueError(f"dtype={dtype} must be float32 or float64")
-    call = jax.ffi.ffi_call(f"jaxdetumble_{kind}_{_DTYPES[dtype]}", jax.ShapeDtypeStruct(args[-1].shape, dtype),
-                            vmap_method="broadcast_all")
+    out = jax.ShapeDtypeStruct(args[-1].shape, dtype)
+    call = jax.ffi.ffi_call(f"jaxdetumble_{kind}_{_DTYPES[dtype]}", out, vmap_method="broadcast_all")
     return call(*(a.astype(dtype) for a in args))
 
 

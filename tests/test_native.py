@@ -143,4 +143,4 @@ def test_build_without_a_compiler_says_so(monkeypatch, tmp_path):
     if native._compiler() and native._compiler().endswith("false"):
         with pytest.raises(RuntimeError, match="false .* failed"):
             native._build()
-    assert not list(tmp_path.glob("*.so"))  # nothing half-built left behind
+    assert not list(tmp_path.rglob("*.so"))  # nothing half-built left behind
