@@ -156,6 +156,37 @@ bool SolveOne(const T* D, const T* O, const T* R, T* X, int64_t n, int64_t b_, i
   return true;
 }
 
+// The recursion for a batch of problems of one shape: the sizes compiled in where they apply
+// (the solver's 18 x 18 blocks, 12 states and 6 wrench components a node, with its one or two
+// right-hand sides, so that the inner loops unroll), and a workspace of `extra` more block
+// arrays for the caller (`Blocks`), kept per thread and reused from call to call (no allocation
+// or zeroing on the solver's hot path once it has grown).
+template <typename T>
+class Recursion {
+ public:
+  Recursion(int64_t n, int64_t b, int64_t m, int extra = 0) : n_(n), b_(b), m_(m) {
+    one_ = SolveOne<T, 0, 0>;
+    if (b == 18 && m == 1) one_ = SolveOne<T, 18, 1>;
+    if (b == 18 && m == 2) one_ = SolveOne<T, 18, 2>;
+    static thread_local std::vector<T> workspace;
+    if (workspace.size() < static_cast<size_t>((2 + extra) * n * b * b))
+      workspace.resize((2 + extra) * n * b * b);
+    ws_ = workspace.data();
+  }
+  // The i-th of the caller's block arrays (n b^2 entries).
+  T* Blocks(int i) const { return ws_ + (2 + i) * n_ * b_ * b_; }
+  // X = H^-1 R for one problem, NaN in X where the factorisation fails.
+  void operator()(const T* D, const T* O, const T* R, T* X) const {
+    if (!one_(D, O, R, X, n_, b_, m_, ws_, ws_ + n_ * b_ * b_))
+      for (int64_t i = 0; i < n_ * b_ * m_; ++i) X[i] = std::numeric_limits<T>::quiet_NaN();
+  }
+
+ private:
+  int64_t n_, b_, m_;
+  bool (*one_)(const T*, const T*, const T*, T*, int64_t, int64_t, int64_t, T*, T*);
+  T* ws_;
+};
+
 template <ffi::DataType dtype>
 ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dtype> R,
                      ffi::ResultBuffer<dtype> X) {
@@ -171,22 +202,10 @@ ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dty
   if (O.element_count() != batch * (n - 1) * b * b)
     return ffi::Error::InvalidArgument("O must be (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
-  std::vector<T> U(n * b * b), P((n > 1 ? n - 1 : 1) * b * b);
-  const T* d = D.typed_data();
-  const T* o = O.typed_data();
-  const T* r = R.typed_data();
-  T* x = X->typed_data();
-  // The solver's blocks (18 x 18: 12 states and 6 wrench components a node) with its one or two
-  // right-hand sides compiled with the sizes known, so that the inner loops unroll.
-  auto one = SolveOne<T, 0, 0>;
-  if (b == 18 && m == 1) one = SolveOne<T, 18, 1>;
-  if (b == 18 && m == 2) one = SolveOne<T, 18, 2>;
-  for (int64_t p = 0; p < batch; ++p) {
-    T* xp = x + p * n * b * m;
-    if (!one(d + p * n * b * b, o + p * (n - 1) * b * b, r + p * n * b * m, xp, n, b, m,
-             U.data(), P.data()))
-      for (int64_t i = 0; i < n * b * m; ++i) xp[i] = std::numeric_limits<T>::quiet_NaN();
-  }
+  const Recursion<T> solve(n, b, m);
+  for (int64_t p = 0; p < batch; ++p)
+    solve(D.typed_data() + p * n * b * b, O.typed_data() + p * (n - 1) * b * b,
+          R.typed_data() + p * n * b * m, X->typed_data() + p * n * b * m);
   return ffi::Error::Success();
 }
 
@@ -239,22 +258,16 @@ ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<
   if (Dx && (Dx->element_count() != batch * n * bb || Ox->element_count() != batch * (n - 1) * bb))
     return ffi::Error::InvalidArgument("Dx (..., n, b, b) and Ox (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
-  const int64_t nm1 = n > 1 ? n - 1 : 1;
-  std::vector<T> Dw(n * bb), Ow(nm1 * bb), U(n * bb), P(nm1 * bb);
-  auto one = SolveOne<T, 0, 0>;
-  if (b == 18 && m == 1) one = SolveOne<T, 18, 1>;
-  if (b == 18 && m == 2) one = SolveOne<T, 18, 2>;
-  const bool known = b == 18;
+  const Recursion<T> solve(n, b, m, 2);
+  T *Dw = solve.Blocks(0), *Ow = solve.Blocks(1);
+  auto form = b == 18 ? FormBlocks<T, 18> : FormBlocks<T, 0>;
   for (int64_t p = 0; p < batch; ++p) {
     const T* Dxp = Dx ? Dx->typed_data() + p * n * bb : nullptr;
     const T* Oxp = Ox ? Ox->typed_data() + p * (n - 1) * bb : nullptr;
-    auto form = known ? FormBlocks<T, 18> : FormBlocks<T, 0>;
     form(G.typed_data() + p * n * g * b, A.typed_data() + p * (n - 1) * c * b,
          B.typed_data() + p * (n - 1) * c * b, d.typed_data() + p * n * b, Dxp, Oxp, n, g, c, b,
-         Dw.data(), Ow.data());
-    T* xp = X->typed_data() + p * n * b * m;
-    if (!one(Dw.data(), Ow.data(), R.typed_data() + p * n * b * m, xp, n, b, m, U.data(), P.data()))
-      for (int64_t i = 0; i < n * b * m; ++i) xp[i] = std::numeric_limits<T>::quiet_NaN();
+         Dw, Ow);
+    solve(Dw, Ow, R.typed_data() + p * n * b * m, X->typed_data() + p * n * b * m);
   }
   return ffi::Error::Success();
 }
