@@ -49,42 +49,52 @@ inline __attribute__((always_inline)) bool Cholesky(T* S, int64_t b) {
 // sends larger blocks to the scan.
 constexpr int64_t kMaxB = 64;
 
-// X <- U^-T X (X: b x w row-major), i.e. L X' = X with L = U^T: row by row, each row accumulated
-// in registers from the rows above it (kW: w where known when compiled, else 0).
+// X <- U^-T X (X: b x w row-major), i.e. L X' = X with L = U^T: each row, once final, taken
+// from the rows below it (independent updates, kept in flight together; kW: w where known when
+// compiled, else 0).
 template <typename T, int64_t kW>
 inline __attribute__((always_inline)) void SolveUT(const T* U, T* X, int64_t b, int64_t w_) {
   const int64_t w = kW ? kW : w_;
   for (int64_t i = 0; i < b; ++i) {
-    T acc[kW ? kW : kMaxB];
     T* Xi = X + i * w;
-    for (int64_t c = 0; c < w; ++c) acc[c] = Xi[c];
-    for (int64_t j = 0; j < i; ++j) {
-      const T f = U[j * b + i];
-      const T* Xj = X + j * w;
-      for (int64_t c = 0; c < w; ++c) acc[c] -= f * Xj[c];
-    }
     const T inv = T(1) / U[i * b + i];
-    for (int64_t c = 0; c < w; ++c) Xi[c] = acc[c] * inv;
+    for (int64_t c = 0; c < w; ++c) Xi[c] *= inv;
+    for (int64_t l = i + 1; l < b; ++l) {
+      const T f = U[i * b + l];
+      T* Xl = X + l * w;
+      for (int64_t c = 0; c < w; ++c) Xl[c] -= f * Xi[c];
+    }
   }
 }
 
-// out (+)= sign X^T Y for X: rows x b and Y: rows x w row-major (out: b x w), each row of out
-// accumulated in registers.
+// Rows i0 .. i0 + kR - 1 of out (+)= sign X^T Y (X: rows x b, Y: rows x w row-major, out: b x w),
+// accumulated in registers, kR rows at once so that their sums are in flight together.
+template <typename T, int64_t kW, int kR>
+inline __attribute__((always_inline)) void GramRows(const T* X, const T* Y, int64_t rows,
+                                                    int64_t b, int64_t w, int64_t i0, T* out,
+                                                    T sign, bool add) {
+  T acc[kR][kW ? kW : kMaxB];
+  for (int q = 0; q < kR; ++q)
+    for (int64_t c = 0; c < w; ++c) acc[q][c] = add ? out[(i0 + q) * w + c] : T(0);
+  for (int64_t r = 0; r < rows; ++r) {
+    const T* Yr = Y + r * w;
+    for (int q = 0; q < kR; ++q) {
+      const T f = sign * X[r * b + i0 + q];
+      for (int64_t c = 0; c < w; ++c) acc[q][c] += f * Yr[c];
+    }
+  }
+  for (int q = 0; q < kR; ++q)
+    for (int64_t c = 0; c < w; ++c) out[(i0 + q) * w + c] = acc[q][c];
+}
+
+// out (+)= sign X^T Y, two rows of out at a time.
 template <typename T, int64_t kW>
 inline __attribute__((always_inline)) void Gram(const T* X, const T* Y, int64_t rows, int64_t b,
                                                 int64_t w_, T* out, T sign, bool add) {
   const int64_t w = kW ? kW : w_;
-  for (int64_t i = 0; i < b; ++i) {
-    T acc[kW ? kW : kMaxB];
-    T* Oi = out + i * w;
-    for (int64_t c = 0; c < w; ++c) acc[c] = add ? Oi[c] : T(0);
-    for (int64_t r = 0; r < rows; ++r) {
-      const T f = sign * X[r * b + i];
-      const T* Yr = Y + r * w;
-      for (int64_t c = 0; c < w; ++c) acc[c] += f * Yr[c];
-    }
-    for (int64_t c = 0; c < w; ++c) Oi[c] = acc[c];
-  }
+  int64_t i = 0;
+  for (; i + 1 < b; i += 2) GramRows<T, kW, 2>(X, Y, rows, b, w, i, out, sign, add);
+  if (i < b) GramRows<T, kW, 1>(X, Y, rows, b, w, i, out, sign, add);
 }
 
 // X <- U^-1 X (X: b x m row-major).
@@ -209,24 +219,59 @@ ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dty
   return ffi::Error::Success();
 }
 
-// One problem's blocks of H = J^T J + diag(d) (+ Dx, Ox) into D (n b^2) and O ((n-1) b^2).
+// The nonzeros of a row x of length b: their columns and values, their count returned.
+template <typename T>
+inline __attribute__((always_inline)) int64_t Nonzeros(const T* x, int64_t b, int64_t* idx, T* val) {
+  int64_t q = 0;
+  for (int64_t i = 0; i < b; ++i)
+    if (x[i] != T(0)) idx[q] = i, val[q++] = x[i];
+  return q;
+}
+
+// out (b x b row-major) += x^T y for rows x (its nonzeros ix, vx) and y (iy, vy; y itself):
+// entry by entry where y is sparse, along y's whole row (vectorised) where it is not.
+template <typename T, int64_t kB>
+inline __attribute__((always_inline)) void AddOuter(T* out, const int64_t* ix, const T* vx,
+                                                    int64_t qx, const int64_t* iy, const T* vy,
+                                                    int64_t qy, const T* y, int64_t b_) {
+  const int64_t b = kB ? kB : b_;
+  if (4 * qy <= b) {
+    for (int64_t a = 0; a < qx; ++a)
+      for (int64_t c = 0; c < qy; ++c) out[ix[a] * b + iy[c]] += vx[a] * vy[c];
+  } else {
+    for (int64_t a = 0; a < qx; ++a) {
+      T* o = out + ix[a] * b;
+      for (int64_t c = 0; c < b; ++c) o[c] += vx[a] * y[c];
+    }
+  }
+}
+
+// One problem's blocks of H = J^T J + diag(d) (+ Dx, Ox) into D (n b^2) and O ((n-1) b^2), row
+// by row of J, each row's outer products by its nonzeros (J's rows are mostly structural zeros:
+// the trapezoidal defects' 2-9 of 18).
 template <typename T, int64_t kB>
 void FormBlocks(const T* G, const T* A, const T* B, const T* d, const T* Dx, const T* Ox,
                 int64_t n, int64_t g, int64_t c, int64_t b_, T* D, T* O) {
   const int64_t b = kB ? kB : b_, bb = b * b;
+  int64_t ia[kMaxB], ib[kMaxB];
+  T va[kMaxB], vb[kMaxB];
+  for (int64_t i = 0; i < n * bb; ++i) D[i] = Dx ? Dx[i] : T(0);
+  for (int64_t i = 0; i < (n - 1) * bb; ++i) O[i] = Ox ? Ox[i] : T(0);
   for (int64_t k = 0; k < n; ++k) {
     T* Dk = D + k * bb;
-    if (Dx)
-      for (int64_t i = 0; i < bb; ++i) Dk[i] = Dx[k * bb + i];
-    Gram<T, kB>(G + k * g * b, G + k * g * b, g, b, b, Dk, T(1), Dx != nullptr);
-    if (k < n - 1) Gram<T, kB>(A + k * c * b, A + k * c * b, c, b, b, Dk, T(1), true);
-    if (k > 0) Gram<T, kB>(B + (k - 1) * c * b, B + (k - 1) * c * b, c, b, b, Dk, T(1), true);
+    for (int64_t r = 0; r < g; ++r) {
+      const T* x = G + (k * g + r) * b;
+      const int64_t q = Nonzeros(x, b, ia, va);
+      AddOuter<T, kB>(Dk, ia, va, q, ia, va, q, x, b);
+    }
     for (int64_t i = 0; i < b; ++i) Dk[i * b + i] += d[k * b + i];
-    if (k < n - 1) {
-      T* Ok = O + k * bb;
-      if (Ox)
-        for (int64_t i = 0; i < bb; ++i) Ok[i] = Ox[k * bb + i];
-      Gram<T, kB>(A + k * c * b, B + k * c * b, c, b, b, Ok, T(1), Ox != nullptr);
+    if (k == n - 1) break;
+    for (int64_t r = 0; r < c; ++r) {
+      const T *x = A + (k * c + r) * b, *y = B + (k * c + r) * b;
+      const int64_t qa = Nonzeros(x, b, ia, va), qb = Nonzeros(y, b, ib, vb);
+      AddOuter<T, kB>(Dk, ia, va, qa, ia, va, qa, x, b);
+      AddOuter<T, kB>(Dk + bb, ib, vb, qb, ib, vb, qb, y, b);
+      AddOuter<T, kB>(O + k * bb, ia, va, qa, ib, vb, qb, y, b);
     }
   }
 }
