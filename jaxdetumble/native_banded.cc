@@ -112,22 +112,115 @@ inline __attribute__((always_inline)) void SolveU(const T* U, T* X, int64_t b, i
   }
 }
 
-// One problem: false where the factorisation failed. U: n b^2, P: (n-1) b^2 workspace.
-// kB, kM: the block size and the number of right-hand sides where known when compiled (0: b, m).
-template <typename T, int64_t kB, int64_t kM>
-bool SolveOne(const T* D, const T* O, const T* R, T* X, int64_t n, int64_t b_, int64_t m_,
-              T* U, T* P) {
+// The nonzeros of a row x of length b: their columns and values, their count returned.
+template <typename T>
+inline __attribute__((always_inline)) int64_t Nonzeros(const T* x, int64_t b, int64_t* idx,
+                                                       T* val) {
+  int64_t q = 0;
+  for (int64_t i = 0; i < b; ++i)
+    if (x[i] != T(0)) idx[q] = i, val[q++] = x[i];
+  return q;
+}
+
+// out (b x b row-major) += x^T y for rows x (its nonzeros ix, vx) and y (iy, vy; y itself):
+// entry by entry where y is sparse, along y's whole row (vectorised) where it is not.
+template <typename T, int64_t kB>
+inline __attribute__((always_inline)) void AddOuter(T* out, const int64_t* ix, const T* vx,
+                                                    int64_t qx, const int64_t* iy, const T* vy,
+                                                    int64_t qy, const T* y, int64_t b_) {
+  const int64_t b = kB ? kB : b_;
+  if (4 * qy <= b) {
+    for (int64_t a = 0; a < qx; ++a)
+      for (int64_t c = 0; c < qy; ++c) out[ix[a] * b + iy[c]] += vx[a] * vy[c];
+  } else {
+    for (int64_t a = 0; a < qx; ++a) {
+      T* o = out + ix[a] * b;
+      for (int64_t c = 0; c < b; ++c) o[c] += vx[a] * y[c];
+    }
+  }
+}
+
+// out += sum over the `rows` rows of X (and of Y: the same rows, or X itself) of x^T y, by
+// their nonzeros (J's rows are mostly structural zeros: the trapezoidal defects' 2-9 of 18).
+template <typename T, int64_t kB>
+inline __attribute__((always_inline)) void AddGram(T* out, const T* X, const T* Y, int64_t rows,
+                                                   int64_t b) {
+  int64_t ix[kMaxB], iy[kMaxB];
+  T vx[kMaxB], vy[kMaxB];
+  for (int64_t r = 0; r < rows; ++r) {
+    const T *x = X + r * b, *y = Y + r * b;
+    const int64_t qx = Nonzeros(x, b, ix, vx);
+    if (Y == X) {
+      AddOuter<T, kB>(out, ix, vx, qx, ix, vx, qx, x, b);
+    } else {
+      const int64_t qy = Nonzeros(y, b, iy, vy);
+      AddOuter<T, kB>(out, ix, vx, qx, iy, vy, qy, y, b);
+    }
+  }
+}
+
+// Where the recursion takes H's blocks from: each source writes D_k (symmetric, full) and
+// O_k into the factorisation's own storage when the recursion reaches them, so that the
+// blocks are formed while in cache and never stored apart.
+//
+// Stored blocks: D_k symmetrised, O_k copied.
+template <typename T>
+struct StoredBlocks {
+  const T *D, *O;
+  int64_t b;
+  template <int64_t kB>
+  void Diagonal(int64_t k, T* out) const {
+    const int64_t bw = kB ? kB : b;
+    const T* Dk = D + k * bw * bw;
+    for (int64_t i = 0; i < bw; ++i)
+      for (int64_t j = 0; j < bw; ++j) out[i * bw + j] = T(0.5) * (Dk[i * bw + j] + Dk[j * bw + i]);
+  }
+  template <int64_t kB>
+  void Coupling(int64_t k, T* out) const {
+    const int64_t bb = (kB ? kB : b) * (kB ? kB : b);
+    for (int64_t i = 0; i < bb; ++i) out[i] = O[k * bb + i];
+  }
+};
+
+// H = J^T J + diag(d) (+ stored blocks Dx, Ox) from J's block-bidiagonal rows
+// (jaxdetumble.banded.LeastSquares): node rows G (n, g, b), interval rows A, B (n-1, c, b),
+//   D_k = B_{k-1}^T B_{k-1} + G_k^T G_k + diag(d_k) + A_k^T A_k (+ Dx_k),  O_k = A_k^T B_k (+ Ox_k).
+// Exactly symmetric: each outer product x^T x adds the same products to (i, j) and (j, i).
+template <typename T>
+struct RowBlocks {
+  const T *G, *A, *B, *d, *Dx, *Ox;
+  int64_t n, g, c, b;
+  template <int64_t kB>
+  void Diagonal(int64_t k, T* out) const {
+    const int64_t bw = kB ? kB : b, bb = bw * bw;
+    for (int64_t i = 0; i < bb; ++i) out[i] = Dx ? Dx[k * bb + i] : T(0);
+    if (k > 0) AddGram<T, kB>(out, B + (k - 1) * c * bw, B + (k - 1) * c * bw, c, bw);
+    AddGram<T, kB>(out, G + k * g * bw, G + k * g * bw, g, bw);
+    for (int64_t i = 0; i < bw; ++i) out[i * bw + i] += d[k * bw + i];
+    if (k < n - 1) AddGram<T, kB>(out, A + k * c * bw, A + k * c * bw, c, bw);
+  }
+  template <int64_t kB>
+  void Coupling(int64_t k, T* out) const {
+    const int64_t bw = kB ? kB : b, bb = bw * bw;
+    for (int64_t i = 0; i < bb; ++i) out[i] = Ox ? Ox[k * bb + i] : T(0);
+    AddGram<T, kB>(out, A + k * c * bw, B + k * c * bw, c, bw);
+  }
+};
+
+// One problem: false where the factorisation failed. U: n b^2, P: (n-1) b^2 workspace; the
+// blocks from `src` (StoredBlocks, RowBlocks). kB, kM: the block size and the number of
+// right-hand sides where known when compiled (0: b, m).
+template <typename T, int64_t kB, int64_t kM, typename Source>
+bool SolveOne(const Source& src, const T* R, T* X, int64_t n, int64_t b_, int64_t m_, T* U,
+              T* P) {
   const int64_t b = kB ? kB : b_, m = kM ? kM : m_;
   const int64_t bb = b * b, bm = b * m;
   for (int64_t k = 0; k < n; ++k) {
     T* Uk = U + k * bb;
-    const T* Dk = D + k * bb;
-    for (int64_t i = 0; i < b; ++i)
-      for (int64_t j = 0; j < b; ++j) Uk[i * b + j] = T(0.5) * (Dk[i * b + j] + Dk[j * b + i]);
+    src.template Diagonal<kB>(k, Uk);
     if (k > 0) {
       T* Pk = P + (k - 1) * bb;  // P_k = U_{k-1}^-T O_{k-1}
-      const T* Ok = O + (k - 1) * bb;
-      for (int64_t i = 0; i < bb; ++i) Pk[i] = Ok[i];
+      src.template Coupling<kB>(k - 1, Pk);
       SolveUT<T, kB>(U + (k - 1) * bb, Pk, b, b);
       Gram<T, kB>(Pk, Pk, b, b, b, Uk, T(-1), true);  // S -= P^T P
     }
@@ -166,34 +259,31 @@ bool SolveOne(const T* D, const T* O, const T* R, T* X, int64_t n, int64_t b_, i
   return true;
 }
 
-// The recursion for a batch of problems of one shape: the sizes compiled in where they apply
-// (the solver's 18 x 18 blocks, 12 states and 6 wrench components a node, with its one or two
-// right-hand sides, so that the inner loops unroll), and a workspace of `extra` more block
-// arrays for the caller (`Blocks`), kept per thread and reused from call to call (no allocation
-// or zeroing on the solver's hot path once it has grown).
-template <typename T>
+// The recursion for a batch of problems of one shape and block source: the sizes compiled in
+// where they apply (the solver's 18 x 18 blocks, 12 states and 6 wrench components a node,
+// with its one or two right-hand sides, so that the inner loops unroll), and its workspace
+// kept per thread and reused from call to call (no allocation or zeroing on the solver's hot
+// path once it has grown).
+template <typename T, typename Source>
 class Recursion {
  public:
-  Recursion(int64_t n, int64_t b, int64_t m, int extra = 0) : n_(n), b_(b), m_(m) {
-    one_ = SolveOne<T, 0, 0>;
-    if (b == 18 && m == 1) one_ = SolveOne<T, 18, 1>;
-    if (b == 18 && m == 2) one_ = SolveOne<T, 18, 2>;
+  Recursion(int64_t n, int64_t b, int64_t m) : n_(n), b_(b), m_(m) {
+    one_ = SolveOne<T, 0, 0, Source>;
+    if (b == 18 && m == 1) one_ = SolveOne<T, 18, 1, Source>;
+    if (b == 18 && m == 2) one_ = SolveOne<T, 18, 2, Source>;
     static thread_local std::vector<T> workspace;
-    if (workspace.size() < static_cast<size_t>((2 + extra) * n * b * b))
-      workspace.resize((2 + extra) * n * b * b);
+    if (workspace.size() < static_cast<size_t>(2 * n * b * b)) workspace.resize(2 * n * b * b);
     ws_ = workspace.data();
   }
-  // The i-th of the caller's block arrays (n b^2 entries).
-  T* Blocks(int i) const { return ws_ + (2 + i) * n_ * b_ * b_; }
   // X = H^-1 R for one problem, NaN in X where the factorisation fails.
-  void operator()(const T* D, const T* O, const T* R, T* X) const {
-    if (!one_(D, O, R, X, n_, b_, m_, ws_, ws_ + n_ * b_ * b_))
+  void operator()(const Source& src, const T* R, T* X) const {
+    if (!one_(src, R, X, n_, b_, m_, ws_, ws_ + n_ * b_ * b_))
       for (int64_t i = 0; i < n_ * b_ * m_; ++i) X[i] = std::numeric_limits<T>::quiet_NaN();
   }
 
  private:
   int64_t n_, b_, m_;
-  bool (*one_)(const T*, const T*, const T*, T*, int64_t, int64_t, int64_t, T*, T*);
+  bool (*one_)(const Source&, const T*, T*, int64_t, int64_t, int64_t, T*, T*);
   T* ws_;
 };
 
@@ -212,74 +302,14 @@ ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dty
   if (O.element_count() != batch * (n - 1) * b * b)
     return ffi::Error::InvalidArgument("O must be (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
-  const Recursion<T> solve(n, b, m);
+  const Recursion<T, StoredBlocks<T>> solve(n, b, m);
   for (int64_t p = 0; p < batch; ++p)
-    solve(D.typed_data() + p * n * b * b, O.typed_data() + p * (n - 1) * b * b,
+    solve({D.typed_data() + p * n * b * b, O.typed_data() + p * (n - 1) * b * b, b},
           R.typed_data() + p * n * b * m, X->typed_data() + p * n * b * m);
   return ffi::Error::Success();
 }
 
-// The nonzeros of a row x of length b: their columns and values, their count returned.
-template <typename T>
-inline __attribute__((always_inline)) int64_t Nonzeros(const T* x, int64_t b, int64_t* idx, T* val) {
-  int64_t q = 0;
-  for (int64_t i = 0; i < b; ++i)
-    if (x[i] != T(0)) idx[q] = i, val[q++] = x[i];
-  return q;
-}
-
-// out (b x b row-major) += x^T y for rows x (its nonzeros ix, vx) and y (iy, vy; y itself):
-// entry by entry where y is sparse, along y's whole row (vectorised) where it is not.
-template <typename T, int64_t kB>
-inline __attribute__((always_inline)) void AddOuter(T* out, const int64_t* ix, const T* vx,
-                                                    int64_t qx, const int64_t* iy, const T* vy,
-                                                    int64_t qy, const T* y, int64_t b_) {
-  const int64_t b = kB ? kB : b_;
-  if (4 * qy <= b) {
-    for (int64_t a = 0; a < qx; ++a)
-      for (int64_t c = 0; c < qy; ++c) out[ix[a] * b + iy[c]] += vx[a] * vy[c];
-  } else {
-    for (int64_t a = 0; a < qx; ++a) {
-      T* o = out + ix[a] * b;
-      for (int64_t c = 0; c < b; ++c) o[c] += vx[a] * y[c];
-    }
-  }
-}
-
-// One problem's blocks of H = J^T J + diag(d) (+ Dx, Ox) into D (n b^2) and O ((n-1) b^2), row
-// by row of J, each row's outer products by its nonzeros (J's rows are mostly structural zeros:
-// the trapezoidal defects' 2-9 of 18).
-template <typename T, int64_t kB>
-void FormBlocks(const T* G, const T* A, const T* B, const T* d, const T* Dx, const T* Ox,
-                int64_t n, int64_t g, int64_t c, int64_t b_, T* D, T* O) {
-  const int64_t b = kB ? kB : b_, bb = b * b;
-  int64_t ia[kMaxB], ib[kMaxB];
-  T va[kMaxB], vb[kMaxB];
-  for (int64_t i = 0; i < n * bb; ++i) D[i] = Dx ? Dx[i] : T(0);
-  for (int64_t i = 0; i < (n - 1) * bb; ++i) O[i] = Ox ? Ox[i] : T(0);
-  for (int64_t k = 0; k < n; ++k) {
-    T* Dk = D + k * bb;
-    for (int64_t r = 0; r < g; ++r) {
-      const T* x = G + (k * g + r) * b;
-      const int64_t q = Nonzeros(x, b, ia, va);
-      AddOuter<T, kB>(Dk, ia, va, q, ia, va, q, x, b);
-    }
-    for (int64_t i = 0; i < b; ++i) Dk[i * b + i] += d[k * b + i];
-    if (k == n - 1) break;
-    for (int64_t r = 0; r < c; ++r) {
-      const T *x = A + (k * c + r) * b, *y = B + (k * c + r) * b;
-      const int64_t qa = Nonzeros(x, b, ia, va), qb = Nonzeros(y, b, ib, vb);
-      AddOuter<T, kB>(Dk, ia, va, qa, ia, va, qa, x, b);
-      AddOuter<T, kB>(Dk + bb, ib, vb, qb, ib, vb, qb, y, b);
-      AddOuter<T, kB>(O + k * bb, ia, va, qa, ib, vb, qb, y, b);
-    }
-  }
-}
-
-// H = J^T J + diag(d) (+ stored blocks Dx, Ox) from J's block-bidiagonal rows
-// (jaxdetumble.banded.LeastSquares):
-//   D_k = G_k^T G_k + A_k^T A_k + B_{k-1}^T B_{k-1} + diag(d_k) (+ Dx_k),  O_k = A_k^T B_k (+ Ox_k),
-// formed in the workspace and solved as above.
+// The solve of H = J^T J + diag(d) (+ Dx, Ox) from J's rows (RowBlocks).
 template <ffi::DataType dtype>
 ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<dtype> B,
                         ffi::Buffer<dtype> d, const ffi::Buffer<dtype>* Dx,
@@ -303,16 +333,16 @@ ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<
   if (Dx && (Dx->element_count() != batch * n * bb || Ox->element_count() != batch * (n - 1) * bb))
     return ffi::Error::InvalidArgument("Dx (..., n, b, b) and Ox (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
-  const Recursion<T> solve(n, b, m, 2);
-  T *Dw = solve.Blocks(0), *Ow = solve.Blocks(1);
-  auto form = b == 18 ? FormBlocks<T, 18> : FormBlocks<T, 0>;
+  const Recursion<T, RowBlocks<T>> solve(n, b, m);
   for (int64_t p = 0; p < batch; ++p) {
-    const T* Dxp = Dx ? Dx->typed_data() + p * n * bb : nullptr;
-    const T* Oxp = Ox ? Ox->typed_data() + p * (n - 1) * bb : nullptr;
-    form(G.typed_data() + p * n * g * b, A.typed_data() + p * (n - 1) * c * b,
-         B.typed_data() + p * (n - 1) * c * b, d.typed_data() + p * n * b, Dxp, Oxp, n, g, c, b,
-         Dw, Ow);
-    solve(Dw, Ow, R.typed_data() + p * n * b * m, X->typed_data() + p * n * b * m);
+    const RowBlocks<T> src{G.typed_data() + p * n * g * b,
+                           A.typed_data() + p * (n - 1) * c * b,
+                           B.typed_data() + p * (n - 1) * c * b,
+                           d.typed_data() + p * n * b,
+                           Dx ? Dx->typed_data() + p * n * bb : nullptr,
+                           Ox ? Ox->typed_data() + p * (n - 1) * bb : nullptr,
+                           n, g, c, b};
+    solve(src, R.typed_data() + p * n * b * m, X->typed_data() + p * n * b * m);
   }
   return ffi::Error::Success();
 }
