@@ -14,6 +14,7 @@
 // A factorisation that meets a pivot that is not positive (or not finite) writes NaN into that
 // problem's X only, as the scan's Cholesky does; callers test X for finiteness.
 
+#include <algorithm>
 #include <cmath>
 #include <cstdint>
 #include <limits>
@@ -112,49 +113,54 @@ inline __attribute__((always_inline)) void SolveU(const T* U, T* X, int64_t b, i
   }
 }
 
-// The nonzeros of a row x of length b: their columns and values, their count returned.
+// Which columns of J's rows can be nonzero: for each of a block row's `rows` rows, the columns
+// where that row is nonzero at any of the `count` blocks (the union over the nodes or intervals,
+// so the structural zeros that every node shares, 80-88 % of the trapezoidal rows, are skipped
+// without a test a node; a zero that is not structural costs only a product by zero).
+// cols[r * b + a], a < nnz[r]: row r's columns in increasing order.
 template <typename T>
-inline __attribute__((always_inline)) int64_t Nonzeros(const T* x, int64_t b, int64_t* idx,
-                                                       T* val) {
-  int64_t q = 0;
-  for (int64_t i = 0; i < b; ++i)
-    if (x[i] != T(0)) idx[q] = i, val[q++] = x[i];
-  return q;
-}
-
-// out (b x b row-major) += x^T y for rows x (its nonzeros ix, vx) and y (iy, vy; y itself):
-// entry by entry where y is sparse, along y's whole row (vectorised) where it is not.
-template <typename T, int64_t kB>
-inline __attribute__((always_inline)) void AddOuter(T* out, const int64_t* ix, const T* vx,
-                                                    int64_t qx, const int64_t* iy, const T* vy,
-                                                    int64_t qy, const T* y, int64_t b_) {
-  const int64_t b = kB ? kB : b_;
-  if (4 * qy <= b) {
-    for (int64_t a = 0; a < qx; ++a)
-      for (int64_t c = 0; c < qy; ++c) out[ix[a] * b + iy[c]] += vx[a] * vy[c];
-  } else {
-    for (int64_t a = 0; a < qx; ++a) {
-      T* o = out + ix[a] * b;
-      for (int64_t c = 0; c < b; ++c) o[c] += vx[a] * y[c];
+struct Pattern {
+  int64_t* nnz;
+  int64_t* cols;
+  // Built from X (count, rows, b), into the caller's storage (rows and rows * b entries;
+  // `sum`, rows * b: the sums of |X| over the blocks, nonzero exactly where some entry is,
+  // NaN included, in one vectorised pass).
+  void Build(const T* X, int64_t count, int64_t rows, int64_t b, T* sum) {
+    for (int64_t i = 0; i < rows * b; ++i) sum[i] = T(0);
+    for (int64_t k = 0; k < count; ++k)
+      for (int64_t i = 0; i < rows * b; ++i) sum[i] += std::abs(X[k * rows * b + i]);
+    for (int64_t r = 0; r < rows; ++r) {
+      nnz[r] = 0;
+      for (int64_t i = 0; i < b; ++i)
+        if (sum[r * b + i] != T(0)) cols[r * b + nnz[r]++] = i;
     }
   }
-}
+};
 
-// out += sum over the `rows` rows of X (and of Y: the same rows, or X itself) of x^T y, by
-// their nonzeros (J's rows are mostly structural zeros: the trapezoidal defects' 2-9 of 18).
+// out (b x b row-major) += sum_r x_r^T y_r over the `rows` rows of X and Y (Y may be X), by
+// their patterns: entry by entry where y's row is sparse, along y's whole row (vectorised) where
+// it is not.
 template <typename T, int64_t kB>
-inline __attribute__((always_inline)) void AddGram(T* out, const T* X, const T* Y, int64_t rows,
-                                                   int64_t b) {
-  int64_t ix[kMaxB], iy[kMaxB];
-  T vx[kMaxB], vy[kMaxB];
+inline __attribute__((always_inline)) void AddGram(T* out, const T* X, const Pattern<T>& px,
+                                                   const T* Y, const Pattern<T>& py,
+                                                   int64_t rows, int64_t b_) {
+  const int64_t b = kB ? kB : b_;
   for (int64_t r = 0; r < rows; ++r) {
     const T *x = X + r * b, *y = Y + r * b;
-    const int64_t qx = Nonzeros(x, b, ix, vx);
-    if (Y == X) {
-      AddOuter<T, kB>(out, ix, vx, qx, ix, vx, qx, x, b);
+    const int64_t qx = px.nnz[r], qy = py.nnz[r];
+    const int64_t *ix = px.cols + r * b, *iy = py.cols + r * b;
+    if (4 * qy <= b) {
+      for (int64_t a = 0; a < qx; ++a) {
+        const T f = x[ix[a]];
+        T* o = out + ix[a] * b;
+        for (int64_t c = 0; c < qy; ++c) o[iy[c]] += f * y[iy[c]];
+      }
     } else {
-      const int64_t qy = Nonzeros(y, b, iy, vy);
-      AddOuter<T, kB>(out, ix, vx, qx, iy, vy, qy, y, b);
+      for (int64_t a = 0; a < qx; ++a) {
+        const T f = x[ix[a]];
+        T* o = out + ix[a] * b;
+        for (int64_t c = 0; c < b; ++c) o[c] += f * y[c];
+      }
     }
   }
 }
@@ -184,26 +190,31 @@ struct StoredBlocks {
 
 // H = J^T J + diag(d) (+ stored blocks Dx, Ox) from J's block-bidiagonal rows
 // (jaxdetumble.banded.LeastSquares): node rows G (n, g, b), interval rows A, B (n-1, c, b),
-//   D_k = B_{k-1}^T B_{k-1} + G_k^T G_k + diag(d_k) + A_k^T A_k (+ Dx_k),  O_k = A_k^T B_k (+ Ox_k).
-// Exactly symmetric: each outer product x^T x adds the same products to (i, j) and (j, i).
+//   D_k = B_{k-1}^T B_{k-1} + G_k^T G_k + diag(d_k) + A_k^T A_k (+ Dx_k),  O_k = A_k^T B_k (+ Ox_k),
+// each by the rows' patterns (pG, pA, pB). Exactly symmetric: each outer product x^T x adds the
+// same products to (i, j) and (j, i).
 template <typename T>
 struct RowBlocks {
   const T *G, *A, *B, *d, *Dx, *Ox;
   int64_t n, g, c, b;
+  Pattern<T> pG, pA, pB;
   template <int64_t kB>
   void Diagonal(int64_t k, T* out) const {
     const int64_t bw = kB ? kB : b, bb = bw * bw;
     for (int64_t i = 0; i < bb; ++i) out[i] = Dx ? Dx[k * bb + i] : T(0);
-    if (k > 0) AddGram<T, kB>(out, B + (k - 1) * c * bw, B + (k - 1) * c * bw, c, bw);
-    AddGram<T, kB>(out, G + k * g * bw, G + k * g * bw, g, bw);
+    if (k > 0) {
+      const T* Bk = B + (k - 1) * c * bw;
+      AddGram<T, kB>(out, Bk, pB, Bk, pB, c, bw);
+    }
+    AddGram<T, kB>(out, G + k * g * bw, pG, G + k * g * bw, pG, g, bw);
     for (int64_t i = 0; i < bw; ++i) out[i * bw + i] += d[k * bw + i];
-    if (k < n - 1) AddGram<T, kB>(out, A + k * c * bw, A + k * c * bw, c, bw);
+    if (k < n - 1) AddGram<T, kB>(out, A + k * c * bw, pA, A + k * c * bw, pA, c, bw);
   }
   template <int64_t kB>
   void Coupling(int64_t k, T* out) const {
     const int64_t bw = kB ? kB : b, bb = bw * bw;
     for (int64_t i = 0; i < bb; ++i) out[i] = Ox ? Ox[k * bb + i] : T(0);
-    AddGram<T, kB>(out, A + k * c * bw, B + k * c * bw, c, bw);
+    AddGram<T, kB>(out, A + k * c * bw, pA, B + k * c * bw, pB, c, bw);
   }
 };
 
@@ -334,14 +345,22 @@ ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<
     return ffi::Error::InvalidArgument("Dx (..., n, b, b) and Ox (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
   const Recursion<T, RowBlocks<T>> solve(n, b, m);
+  // The rows' patterns, per problem (per thread, reused).
+  static thread_local std::vector<int64_t> counts, cols;
+  static thread_local std::vector<T> sums;
+  const int64_t rows = g + 2 * c;
+  counts.resize(rows), cols.resize(rows * b), sums.resize(std::max(g, c) * b);
+  T* seen = sums.data();
+  Pattern<T> pG{counts.data(), cols.data()}, pA{counts.data() + g, cols.data() + g * b},
+      pB{counts.data() + g + c, cols.data() + (g + c) * b};
   for (int64_t p = 0; p < batch; ++p) {
-    const RowBlocks<T> src{G.typed_data() + p * n * g * b,
-                           A.typed_data() + p * (n - 1) * c * b,
-                           B.typed_data() + p * (n - 1) * c * b,
-                           d.typed_data() + p * n * b,
+    const T *Gp = G.typed_data() + p * n * g * b, *Ap = A.typed_data() + p * (n - 1) * c * b,
+            *Bp = B.typed_data() + p * (n - 1) * c * b;
+    pG.Build(Gp, n, g, b, seen), pA.Build(Ap, n - 1, c, b, seen), pB.Build(Bp, n - 1, c, b, seen);
+    const RowBlocks<T> src{Gp, Ap, Bp, d.typed_data() + p * n * b,
                            Dx ? Dx->typed_data() + p * n * bb : nullptr,
                            Ox ? Ox->typed_data() + p * (n - 1) * bb : nullptr,
-                           n, g, c, b};
+                           n, g, c, b, pG, pA, pB};
     solve(src, R.typed_data() + p * n * b * m, X->typed_data() + p * n * b * m);
   }
   return ffi::Error::Success();

@@ -75,14 +75,18 @@ def test_a_failed_factorisation_stays_in_its_problem():
     assert np.isnan(X[0]).all() and np.isfinite(X[1:]).all()
 
 
+@pytest.mark.parametrize("density", [1.0, 0.2])
 @pytest.mark.parametrize("extra", [False, True])
 @pytest.mark.parametrize("n, g, c, b, m", [(51, 6, 12, 18, 2), (51, 6, 12, 18, 1), (7, 3, 4, 5, 1), (1, 20, 3, 4, 2)])
-def test_least_squares_from_rows_matches_the_formed_blocks(n, g, c, b, m, extra):
+def test_least_squares_from_rows_matches_the_formed_blocks(n, g, c, b, m, extra, density):
     """H = J^T J + diag(d) (+ stored blocks) formed inside the call from J's rows
-    (banded.LeastSquares) against the same matrix formed by XLA and solved densely."""
+    (banded.LeastSquares) against the same matrix formed by XLA and solved densely; dense rows,
+    and sparse ones (``density`` of the entries nonzero, a pattern of their own at each node and
+    in each problem, as the C++ skips the columns that are zero at every node of a row)."""
     rng = np.random.default_rng(n + g + m)
     f = lambda *shape: jnp.asarray(rng.normal(size=(2, *shape)))
-    G, A, B, R = f(n, g, b), f(n - 1, c, b), f(n - 1, c, b), f(n, b, m)
+    sparse = lambda X: X * (rng.uniform(size=X.shape) < density)
+    G, A, B, R = sparse(f(n, g, b)), sparse(f(n - 1, c, b)), sparse(f(n - 1, c, b)), f(n, b, m)
     d = jnp.asarray(rng.uniform(0.5, 1.0, size=(2, n, b)))
     Dx = Ox = None
     if extra:  # a symmetric (indefinite) D part and an O part, small enough to keep H definite
@@ -103,6 +107,16 @@ def test_least_squares_failure_stays_in_its_problem():
     d = jnp.ones((3, 8, 18)).at[1, 4, 2].set(-1e6)  # problem 1 indefinite
     X = np.asarray(jax.vmap(native.least_squares_solve_many)(G, A, B, d, jnp.ones((3, 8, 18, 1))))
     assert np.isnan(X[1]).all() and np.isfinite(X[[0, 2]]).all()
+
+
+def test_least_squares_nan_in_a_zero_column_is_not_skipped():
+    """A NaN where a row is otherwise zero at every node (a column the C++'s pattern would skip
+    were it zero) fails its problem, and only it."""
+    rng = np.random.default_rng(6)
+    G, A, B = (jnp.asarray(rng.normal(size=s)) for s in ((3, 8, 6, 18), (3, 7, 12, 18), (3, 7, 12, 18)))
+    A = A.at[:, :, 0, 5].set(0.0).at[2, 3, 0, 5].set(jnp.nan)
+    X = np.asarray(jax.vmap(native.least_squares_solve_many)(G, A, B, jnp.ones((3, 8, 18)), jnp.ones((3, 8, 18, 1))))
+    assert np.isnan(X[2]).all() and np.isfinite(X[:2]).all()
 
 
 def test_auto_is_native_on_the_cpu():
