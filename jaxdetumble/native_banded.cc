@@ -298,6 +298,12 @@ class Recursion {
   T* ws_;
 };
 
+// A buffer's number of entries, signed as the sizes it is checked against.
+template <typename Buffer>
+inline int64_t Size(const Buffer& x) {
+  return static_cast<int64_t>(x.element_count());
+}
+
 template <ffi::DataType dtype>
 ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dtype> R,
                      ffi::ResultBuffer<dtype> X) {
@@ -310,7 +316,7 @@ ffi::Error SolveImpl(ffi::Buffer<dtype> D, ffi::Buffer<dtype> O, ffi::Buffer<dty
     return ffi::Error::InvalidArgument("D (..., n, b, b) and R (..., n, b, m) disagree");
   int64_t batch = 1;
   for (int64_t i = 0; i < rank - 3; ++i) batch *= dd[i];
-  if (O.element_count() != batch * (n - 1) * b * b)
+  if (Size(O) != batch * (n - 1) * b * b)
     return ffi::Error::InvalidArgument("O must be (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
   const Recursion<T, StoredBlocks<T>> solve(n, b, m);
@@ -338,10 +344,10 @@ ffi::Error LeastSquares(ffi::Buffer<dtype> G, ffi::Buffer<dtype> A, ffi::Buffer<
   int64_t batch = 1;
   for (int64_t i = 0; i < rank - 3; ++i) batch *= gd[i];
   const int64_t bb = b * b;
-  if (A.element_count() != batch * (n - 1) * c * b || B.element_count() != A.element_count() ||
-      d.element_count() != batch * n * b)
+  if (Size(A) != batch * (n - 1) * c * b || Size(B) != Size(A) ||
+      Size(d) != batch * n * b)
     return ffi::Error::InvalidArgument("A, B (..., n - 1, c, b) and d (..., n, b)");
-  if (Dx && (Dx->element_count() != batch * n * bb || Ox->element_count() != batch * (n - 1) * bb))
+  if (Dx && (Size(*Dx) != batch * n * bb || Size(*Ox) != batch * (n - 1) * bb))
     return ffi::Error::InvalidArgument("Dx (..., n, b, b) and Ox (..., n - 1, b, b)");
   if (b > kMaxB || m > kMaxB) return ffi::Error::InvalidArgument("blocks wider than 64");
   const Recursion<T, RowBlocks<T>> solve(n, b, m);
