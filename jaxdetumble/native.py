@@ -11,7 +11,8 @@ and kept in a cache folder (``$JAXDETUMBLE_NATIVE_CACHE``, else ``$XDG_CACHE_HOM
 or ``~/.cache/jaxdetumble``) under a name made of the source, jaxlib's version and the CPU's
 instruction-set flags, so a home folder shared by unlike cluster nodes holds one build per CPU.
 
-Without a compiler ``available()`` is False and says why (:func:`build_error`); then
+Without a compiler ``available()`` is False and says why (:func:`build_error`, and once a process
+as a warning on the ``jaxdetumble.native`` logger); then
 ``linear_solver="auto"`` stays the scan and an explicit ``"native"`` is refused when the solver's
 options are made (:class:`jaxdetumble.solver.SolverOptions`). On an accelerator ``"native"`` is
 the scan (the call exists for the CPU only), as ``"fused"`` is the scan off NVIDIA GPUs.
@@ -22,6 +23,7 @@ from __future__ import annotations
 import ctypes
 import functools
 import hashlib
+import logging
 import os
 import platform
 import shutil
@@ -100,7 +102,12 @@ def _library():
         for target in _TARGETS:
             jax.ffi.register_ffi_target(target, jax.ffi.pycapsule(getattr(lib, target)), platform="cpu")
     except (OSError, RuntimeError, AttributeError) as err:
-        return None, f"{type(err).__name__}: {err}"
+        why = f"{type(err).__name__}: {err}"
+        # Once a process (cached): the CPU then runs the slower scan, and the user should know why.
+        logging.getLogger(__name__).warning(
+            "jaxdetumble: the native CPU solve could not be built, linear_solver='auto' uses the "
+            "scan (slower): %s", why)
+        return None, why
     return lib, None
 
 

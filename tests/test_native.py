@@ -158,3 +158,17 @@ def test_build_without_a_compiler_says_so(monkeypatch, tmp_path):
         with pytest.raises(RuntimeError, match="false .* failed"):
             native._build()
     assert not list(tmp_path.rglob("*.so"))  # nothing half-built left behind
+
+
+def test_a_failed_build_is_logged_once_with_its_reason(monkeypatch, caplog):
+    """Where the build fails the CPU falls back to the scan; the user is told why (a logged
+    warning: not a Python warning, which the suite turns into errors)."""
+    def fail():
+        raise RuntimeError("no C++ compiler found ($CXX, c++, g++, clang++)")
+
+    monkeypatch.setattr(native, "_build", fail)
+    with caplog.at_level("WARNING", logger="jaxdetumble.native"):
+        lib, why = native._library.__wrapped__()  # the uncached function: the real one stays built
+    assert lib is None and "no C++ compiler" in why
+    assert [r.levelname for r in caplog.records] == ["WARNING"]
+    assert "uses the scan" in caplog.records[0].getMessage() and why in caplog.records[0].getMessage()
