@@ -483,11 +483,27 @@ def _sigma(box: Box, lo, hi):
             jnp.where(free, box.zu / jnp.where(free, hi - box.z, 1.0), 0.0))
 
 
+def _masked(D, O, free):
+    """``D, O`` with the fixed variables' (``free == 0``) rows and columns zeroed."""
+    return free[:, :, None] * D * free[:, None, :], free[:-1, :, None] * O * free[1:, None, :]
+
+
 def _masked_blocks(D, O, diag, free):
     """The step's block-tridiagonal matrix: fixed variables' rows and columns replaced by the
     identity, ``diag`` (Sigma + damping) added."""
-    return (free[:, :, None] * D * free[:, None, :] + jax.vmap(jnp.diag)(diag),
-            free[:-1, :, None] * O * free[1:, None, :])
+    Dm, Om = _masked(D, O, free)
+    return Dm + jax.vmap(jnp.diag)(diag), Om
+
+
+def _step_matrix(opts: SolverOptions, d, rho, D, O, curv, diag, free):
+    """The step's matrix as ``banded`` takes it, ``(Dm, Om)``: J's rows
+    (:class:`banded.LeastSquares`, ``Om`` None) with the curvature's blocks ``curv`` (``(D, O,
+    ...)``, None for none) stored beside them, where :func:`_least_squares`; else the formed
+    blocks ``D, O`` (the curvature in them), :func:`_masked_blocks`."""
+    if _least_squares(opts, d, curv is not None):  # the solve forms J^T J from J's rows itself
+        extra = () if curv is None else _masked(curv[0], curv[1], free)
+        return banded.LeastSquares(*d.factors(rho, free), diag, *extra), None
+    return _masked_blocks(D, O, diag, free)
 
 
 def _barrier_gradient_T(T: Box, g, lo, hi, beta):
@@ -599,11 +615,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     fixed = (uZ <= lZ).astype(D.dtype)
     free = 1.0 - fixed
     diag = sig_Z[0] + sig_Z[1] + s.mu * free + fixed
-    if _least_squares(opts, d, curv is not None):  # the solve forms J^T J from J's rows itself
-        extra = () if curv is None else _masked_blocks(curv[0], curv[1], jnp.zeros_like(diag), free)
-        Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag, *extra), None
-    else:
-        Dm, Om = _masked_blocks(D, O, diag, free)
+    Dm, Om = _step_matrix(opts, d, rho, D, O, curv, diag, free)
     bgZ = _barrier_gradient(s.Z, gZ, lZ, uZ, beta)
     dZ, dT, ok, bgT, sig_T = _newton_solve(nlp, opts, s, Dm, Om, e, cTT, free, bgZ, gT, beta)
     tau = jnp.clip(1.0 - beta, 0.99, 0.995)

@@ -48,7 +48,6 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxdetumble import banded
 from jaxdetumble import solver as S
 from jaxdetumble.nlp import NLP, local_model, objective_curvature, scaled_residuals
 from jaxdetumble.status import Status
@@ -167,11 +166,7 @@ def step(nlp: NLP, opts, s):
     fixed = (uZ <= lZ).astype(D.dtype)
     free = 1.0 - fixed
     diag = sig_Z[0] + sig_Z[1] + s.mu * free + fixed
-    if S._least_squares(opts, d, curvature=True):  # J^T J formed in the native call
-        Dm, Om = banded.LeastSquares(*d.factors(rho, free), diag,
-                                     *S._masked_blocks(cD, cO, jnp.zeros_like(diag), free)), None
-    else:
-        Dm, Om = S._masked_blocks(D, O, diag, free)
+    Dm, Om = S._step_matrix(opts, d, rho, D, O, (cD, cO), diag, free)
     aZ, aT = S._gradient(nlp, d, s.lam, rho)
     bgZ = S._barrier_gradient(s.Z, aZ, lZ, uZ, beta)
     # The fused kernel's refinement near the solution only (SolverOptions.kernel_refine_below).
