@@ -68,34 +68,33 @@ inline __attribute__((always_inline)) void SolveUT(const T* U, T* X, int64_t b, 
   }
 }
 
-// Rows i0 .. i0 + kR - 1 of out (+)= sign X^T Y (X: rows x b, Y: rows x w row-major, out: b x w),
-// accumulated in registers, kR rows at once so that their sums are in flight together.
-template <typename T, int64_t kW, int kR>
-inline __attribute__((always_inline)) void GramRows(const T* X, const T* Y, int64_t rows,
-                                                    int64_t b, int64_t w, int64_t i0, T* out,
-                                                    T sign, bool add) {
-  T acc[kR][kW ? kW : kMaxB];
+// Rows i0 .. i0 + kR - 1 of S -= P^T P (P, S: b x b row-major), accumulated in registers, kR
+// rows at once so that their sums are in flight together.
+template <typename T, int64_t kB, int kR>
+inline __attribute__((always_inline)) void SubtractGramRows(const T* P, T* S, int64_t b,
+                                                            int64_t i0) {
+  T acc[kR][kB ? kB : kMaxB];
   for (int q = 0; q < kR; ++q)
-    for (int64_t c = 0; c < w; ++c) acc[q][c] = add ? out[(i0 + q) * w + c] : T(0);
-  for (int64_t r = 0; r < rows; ++r) {
-    const T* Yr = Y + r * w;
+    for (int64_t c = 0; c < b; ++c) acc[q][c] = S[(i0 + q) * b + c];
+  for (int64_t r = 0; r < b; ++r) {
+    const T* Pr = P + r * b;
     for (int q = 0; q < kR; ++q) {
-      const T f = sign * X[r * b + i0 + q];
-      for (int64_t c = 0; c < w; ++c) acc[q][c] += f * Yr[c];
+      const T f = -Pr[i0 + q];
+      for (int64_t c = 0; c < b; ++c) acc[q][c] += f * Pr[c];
     }
   }
   for (int q = 0; q < kR; ++q)
-    for (int64_t c = 0; c < w; ++c) out[(i0 + q) * w + c] = acc[q][c];
+    for (int64_t c = 0; c < b; ++c) S[(i0 + q) * b + c] = acc[q][c];
 }
 
-// out (+)= sign X^T Y, two rows of out at a time.
-template <typename T, int64_t kW>
-inline __attribute__((always_inline)) void Gram(const T* X, const T* Y, int64_t rows, int64_t b,
-                                                int64_t w_, T* out, T sign, bool add) {
-  const int64_t w = kW ? kW : w_;
+// S -= P^T P (the Schur complement's update), two rows of S at a time (kB: b where known when
+// compiled, else 0).
+template <typename T, int64_t kB>
+inline __attribute__((always_inline)) void SubtractGram(const T* P, T* S, int64_t b_) {
+  const int64_t b = kB ? kB : b_;
   int64_t i = 0;
-  for (; i + 1 < b; i += 2) GramRows<T, kW, 2>(X, Y, rows, b, w, i, out, sign, add);
-  if (i < b) GramRows<T, kW, 1>(X, Y, rows, b, w, i, out, sign, add);
+  for (; i + 1 < b; i += 2) SubtractGramRows<T, kB, 2>(P, S, b, i);
+  if (i < b) SubtractGramRows<T, kB, 1>(P, S, b, i);
 }
 
 // X <- U^-1 X (X: b x m row-major).
@@ -233,7 +232,7 @@ bool SolveOne(const Source& src, const T* R, T* X, int64_t n, int64_t b_, int64_
       T* Pk = P + (k - 1) * bb;  // P_k = U_{k-1}^-T O_{k-1}
       src.template Coupling<kB>(k - 1, Pk);
       SolveUT<T, kB>(U + (k - 1) * bb, Pk, b, b);
-      Gram<T, kB>(Pk, Pk, b, b, b, Uk, T(-1), true);  // S -= P^T P
+      SubtractGram<T, kB>(Pk, Uk, b);
     }
     if (!Cholesky(Uk, b)) return false;
   }
