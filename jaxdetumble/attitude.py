@@ -87,6 +87,28 @@ class EulerAttitude:
         """``(xdot, d xdot / d[x, u])``, mostly written out (:mod:`jaxdetumble.dynamics`)."""
         return dynamics.state_derivative_jacobian(x, u, model.mass, model.inertia)
 
+    def state_derivative_hessian(self, X, U, mu, model):
+        """``(H, g)`` (K, 18, 18), (K, 18): at each node ``w_j = [x_j, u_j]`` the Hessian and
+        gradient in ``w`` of ``mu_j . xdot(w_j)`` (``mu`` (K, 12)), the ``psiddot`` rows'
+        second derivatives in C++ (:func:`jaxdetumble.native.euler_curvature_many`; the CPU
+        only), the other rows' (affine) first derivatives written out."""
+        from jaxdetumble import native
+
+        PSI, PSIDOT = dynamics.PSI, dynamics.PSIDOT
+        q = jnp.concatenate([X[:, PSI], X[:, PSIDOT], U[:, 3:]], axis=1)
+        H9, g9 = native.euler_curvature_many(q, mu[:, 9:12], model.inertia)  # xdot[9:12] = psiddot
+        z3 = jnp.zeros(X.shape[:1] + (3,), X.dtype)
+        # w = [p, psi, v, psidot, f, tau]: psiddot's variables are psi, psidot and tau
+        g = jnp.concatenate([z3, g9[:, 0:3], mu[:, 0:3], mu[:, 3:6] + g9[:, 3:6], mu[:, 6:9] / model.mass,
+                             g9[:, 6:9]], axis=1)
+
+        def spread(B, axis):  # 9 -> 18 along axis, zeros at p, v and f
+            parts = jnp.split(B, 3, axis=axis)
+            zero = jnp.zeros_like(parts[0])
+            return jnp.concatenate([zero, parts[0], zero, parts[1], zero, parts[2]], axis=axis)
+
+        return spread(spread(H9, 1), 2), g
+
     def initial_state(self, scenario):
         return scenario.x0
 

@@ -4,7 +4,10 @@ XLA's CPU backend runs the scan solve (:func:`jaxdetumble.banded.cholesky`) as `
 steps of a few small library calls each, about 0.7-1.2 ms a problem for the paper's 51 blocks of
 18 x 18 whatever the batch (``benchmarks/step_profile.py``), while the arithmetic is about one
 MFLOP. ``native_banded.cc`` is the same recursion as one XLA FFI call (a loop over the batch in
-one C++ function, no Python and no per-block dispatch). It is built here, the first time it is
+one C++ function, no Python and no per-block dispatch). ``native_euler.cc`` is the Euler-angle
+dynamics' second derivatives that the SQP's exact Hessian needs (:func:`euler_curvature_many`,
+``SolverOptions.sqp_curvature``): XLA's forward-over-reverse of them is about 0.6 of a 1.3 ms SQP
+step on the CPU. Both are built here into one library, the first time it is
 used, with the system's C++ compiler (``$CXX``, else ``c++``, ``g++`` or ``clang++``) against the
 XLA FFI headers that jaxlib ships (``jax.ffi.include_dir()``), for this CPU (``-march=native``),
 and kept in a cache folder (``$JAXDETUMBLE_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/jaxdetumble``
@@ -34,9 +37,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-SOURCE = Path(__file__).with_name("native_banded.cc")
+SOURCES = tuple(Path(__file__).with_name(name) for name in ("native_banded.cc", "native_euler.cc"))
 # the calls, each for float64 and float32
-_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve")
+_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve", "euler_curvature")
 _DTYPES = {np.dtype(np.float64): "f64", np.dtype(np.float32): "f32"}
 _TARGETS = [f"jaxdetumble_{kind}_{t}" for kind in _KINDS for t in _DTYPES.values()]
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
@@ -72,8 +75,8 @@ def _compiler() -> str | None:
 def _build() -> ctypes.CDLL:
     import jaxlib
 
-    src = SOURCE.read_bytes()
-    key = hashlib.sha256(src + jaxlib.__version__.encode() + _cpu_flags().encode()
+    srcs = [source.read_bytes() for source in SOURCES]
+    key = hashlib.sha256(b"".join(srcs) + jaxlib.__version__.encode() + _cpu_flags().encode()
                          + " ".join(FLAGS).encode()).hexdigest()[:16]
     lib = cache_dir() / f"native_banded_{key}.so"
     if not lib.exists():
@@ -84,9 +87,10 @@ def _build() -> ctypes.CDLL:
         # Built from the bytes the key was made of (a copy, so an edited source cannot slip in),
         # under a temporary name and renamed, so concurrent processes never load half a file.
         with tempfile.TemporaryDirectory(dir=lib.parent) as work:
-            cc, tmp = Path(work) / SOURCE.name, Path(work) / lib.name
-            cc.write_bytes(src)
-            cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", str(cc), "-o", str(tmp)]
+            ccs, tmp = [Path(work) / source.name for source in SOURCES], Path(work) / lib.name
+            for cc, src in zip(ccs, srcs):
+                cc.write_bytes(src)
+            cmd = [cxx, *FLAGS, f"-I{jax.ffi.include_dir()}", *map(str, ccs), "-o", str(tmp)]
             done = subprocess.run(cmd, capture_output=True, text=True)
             if done.returncode != 0:
                 raise RuntimeError(f"{' '.join(cmd)} failed:\n{done.stderr[-2000:]}")
@@ -149,3 +153,21 @@ def least_squares_solve_many(G, A, B, d, R, D_extra=None, O_extra=None):
     if D_extra is None:
         return _call("least_squares_solve", G, A, B, d, R)
     return _call("least_squares_plus_solve", G, A, B, d, D_extra, O_extra, R)
+
+
+def euler_curvature_many(q, mu, inertia):
+    """``(H, g)``: the Hessian (..., K, 9, 9) and gradient (..., K, 9) of
+    ``mu . psiddot(psi, psidot, tau)`` at each node's ``q = [psi, psidot, tau]`` (..., K, 9), for
+    the multipliers ``mu`` (..., K, 3) of the ``psiddot`` rows and the body inertia ``inertia``
+    (..., 3, 3) (one for the K nodes; :func:`jaxdetumble.dynamics.euler_acceleration`), by
+    second-order forward mode in C++ (``native_euler.cc``). float32 or float64; under ``vmap``
+    the batch goes to the one call."""
+    if not available():
+        raise RuntimeError(f"the native code is not available: {build_error()}")
+    dtype = np.dtype(q.dtype)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype={dtype} must be float32 or float64")
+    out = (jax.ShapeDtypeStruct(q.shape[:-1] + (9, 9), dtype), jax.ShapeDtypeStruct(q.shape, dtype))
+    call = jax.ffi.ffi_call(f"jaxdetumble_euler_curvature_{_DTYPES[dtype]}", out,
+                            vmap_method="broadcast_all")
+    return call(q, mu.astype(dtype), inertia.astype(dtype))

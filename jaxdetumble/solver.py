@@ -64,6 +64,7 @@ from jaxdetumble.status import Status
 HESSIANS = ("gauss-newton", "exact", "auto")
 ALGORITHMS = ("augmented-lagrangian", "sqp")
 FALLBACKS = (None, "sqp")
+SQP_CURVATURES = ("auto", "jax", "native")
 # The statuses that SolverOptions.fallback solves again (INFEASIBLE and NON_FINITE stand: the
 # SQP would report them too, after up to max_iterations more steps).
 FALLBACK_STATUSES = (Status.MAX_ITERATIONS, Status.STALLED)
@@ -200,6 +201,12 @@ class SolverOptions:
     # seed (benchmarks/RESULTS.md, session 31). Under vmap (the GPU's queue) the cond is a
     # select that computes the curvature at every step: no gain there.
     sqp_curvature_every: int = 1
+    # algorithm="sqp": how the curvature's dynamics part (the Euler-angle psiddot's second
+    # derivatives) is computed: "jax" (forward over reverse mode), "native" (C++ through XLA's FFI,
+    # jaxdetumble/native_euler.cc, on the CPU with the Euler-angle form; JAX elsewhere) or "auto"
+    # (the default): "native" on the CPU where it builds, unless sqp_written_out. Same matrix to
+    # rounding; on the CPU the SQP step 1.3 against 0.8 ms (benchmarks/RESULTS.md, session 32).
+    sqp_curvature: str = "auto"
     debug: bool = False
 
     def __post_init__(self):
@@ -214,6 +221,16 @@ class SolverOptions:
 
             if not native.available():
                 raise ValueError(f"linear_solver='native' is not available here: {native.build_error()}")
+        if self.sqp_curvature not in SQP_CURVATURES:
+            raise ValueError(f"sqp_curvature={self.sqp_curvature!r} must be one of {SQP_CURVATURES}")
+        if self.sqp_curvature == "native":
+            from jaxdetumble import native
+
+            if not native.available():
+                raise ValueError(f"sqp_curvature='native' is not available here: {native.build_error()}")
+            if self.sqp_written_out is True:
+                raise ValueError("sqp_curvature='native' and sqp_written_out=True both choose the curvature's "
+                                 "dynamics code: set one")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
         for name in ("kernel_refine", "kernel_equilibrate", "kernel_least_squares", "sqp_written_out",

@@ -105,11 +105,24 @@ def _linearised_defects(d, dZ, dT):
     return d.c + jnp.einsum("kci,ki->kc", d.Jc, dy)
 
 
-def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False, float32: bool = False):
+def native_curvature(opts) -> bool:
+    """Whether ``opts`` compute the curvature's dynamics part natively here
+    (``SolverOptions.sqp_curvature``): on the CPU, where the native code builds, for "native",
+    and for "auto" unless ``sqp_written_out``."""
+    if opts.sqp_curvature == "jax" or (opts.sqp_curvature == "auto" and opts.sqp_written_out):
+        return False
+    from jaxdetumble import native
+
+    return jax.default_backend() == "cpu" and native.available()
+
+
+def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False, float32: bool = False,
+              native: bool = False):
     """``r^T d2r + lam^T d2c`` as block-tridiagonal ``D, O, e, corner``: node-wise where the
     transcription gives it (trapezoidal; ``written_out``: from the written-out dynamics where the
-    attitude form has them), else by interval (``solver._curvature``). ``float32``: computed in
-    float32 from the float64 point and returned in the point's dtype."""
+    attitude form has them; ``native``: the dynamics' second derivatives in C++ where the form
+    has them, :func:`native_curvature`), else by interval (``solver._curvature``).
+    ``float32``: computed in float32 from the float64 point and returned in the point's dtype."""
     tr = nlp.transcription
     if hasattr(tr, "curvature"):
         W, T = nlp.unscale(Z, zT)
@@ -118,7 +131,7 @@ def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False, float32: bool 
             args = _to_float32(args)
         W, T, model, scale, T_scale, defect_scale, cost_scale, lam = args
         out = tr.curvature(W, T, nlp.nodes, model, scale, T_scale, defect_scale, cost_scale, lam,
-                           written_out)
+                           written_out, native)
     else:
         ops = _to_float32((nlp, Z, zT, r, lam)) if float32 else (nlp, Z, zT, r, lam)
         out = S._curvature(ops)
@@ -135,7 +148,8 @@ def step_curvature(nlp: NLP, opts, s, d):
     ``cond`` is a select that computes the curvature at every step."""
 
     def fresh():
-        return curvature(nlp, s.Z.z, s.T.z, d.r, s.lam, opts.sqp_written_out, opts.sqp_curvature_float32)
+        return curvature(nlp, s.Z.z, s.T.z, d.r, s.lam, opts.sqp_written_out, opts.sqp_curvature_float32,
+                         native_curvature(opts))
 
     if opts.sqp_curvature_every == 1:
         return fresh(), s.stored_curvature

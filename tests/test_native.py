@@ -172,3 +172,92 @@ def test_a_failed_build_is_logged_once_with_its_reason(monkeypatch, caplog):
     assert lib is None and "no C++ compiler" in why
     assert [r.levelname for r in caplog.records] == ["WARNING"]
     assert "uses the scan" in caplog.records[0].getMessage() and why in caplog.records[0].getMessage()
+
+
+# The Euler-angle dynamics' second derivatives (native_euler.cc, SolverOptions.sqp_curvature).
+
+def _spd(rng):
+    """A random symmetric positive definite inertia with random principal axes."""
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    return Q @ np.diag(rng.uniform(5.0, 9.0, 3)) @ Q.T
+
+
+def _phi(q, mu, inertia):
+    from jaxdetumble.dynamics import euler_acceleration
+
+    return jnp.vdot(mu, euler_acceleration(q[:3], q[3:6], q[6:], inertia))
+
+
+_native_curvature = jax.jit(jax.vmap(native.euler_curvature_many))
+_jax_curvature = jax.jit(jax.vmap(jax.vmap(lambda q, m, I: (jax.hessian(_phi)(q, m, I), jax.grad(_phi)(q, m, I)),
+                                           in_axes=(0, 0, None))))
+
+
+@pytest.mark.parametrize("K", [1, 3, 5, 51])
+def test_euler_curvature_matches_jax_hessian(K):
+    """The C++ Hessian and gradient of mu . psiddot against JAX's forward-over-reverse of
+    dynamics.euler_acceleration: three problems with their own full inertias in one batch, node
+    counts that do and do not fill the vector lanes, attitudes up to 1.4 rad of pitch."""
+    rng = np.random.default_rng(K)
+    q = rng.normal(size=(3, K, 9))
+    q[..., 1] = rng.uniform(-1.4, 1.4, size=(3, K))
+    mu = rng.normal(size=(3, K, 3))
+    inertia = np.stack([_spd(rng) for _ in range(3)])
+    args = tuple(jnp.asarray(a) for a in (q, mu, inertia))
+    (H, g), (H_ref, g_ref) = _native_curvature(*args), _jax_curvature(*args)
+    assert H.shape == (3, K, 9, 9) and g.shape == (3, K, 9)
+    scale = float(jnp.max(jnp.abs(H_ref)))
+    assert scale > 0.1
+    np.testing.assert_allclose(H, H_ref, rtol=1e-12, atol=1e-12 * scale)
+    np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(g_ref))))
+    H32, g32 = _native_curvature(*(a.astype(jnp.float32) for a in args))
+    assert H32.dtype == jnp.float32
+    np.testing.assert_allclose(H32, H_ref, rtol=1e-3, atol=1e-4 * scale)
+
+
+def test_state_derivative_hessian_matches_jax():
+    """EulerAttitude.state_derivative_hessian, the 18 x 18 node block the SQP's curvature
+    takes (the psiddot rows native, the affine rows and the mass written out), against
+    jax.hessian of mu . xdot over w = [x, u]."""
+    from jaxdetumble.attitude import EulerAttitude
+    from jaxdetumble.dynamics import state_derivative
+
+    rng = np.random.default_rng(5)
+    W, mu = jnp.asarray(rng.normal(size=(7, 18))), jnp.asarray(rng.normal(size=(7, 12)))
+    model = type("Model", (), dict(mass=jnp.asarray(37.0), inertia=jnp.asarray(_spd(rng))))
+    H, g = jax.jit(lambda W, mu: EulerAttitude().state_derivative_hessian(W[:, :12], W[:, 12:], mu, model))(W, mu)
+    f = lambda w, m: jnp.vdot(m, state_derivative(w[:12], w[12:], model.mass, model.inertia))
+    H_ref, g_ref = jax.vmap(jax.hessian(f))(W, mu), jax.vmap(jax.grad(f))(W, mu)
+    np.testing.assert_allclose(H, H_ref, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(H_ref))))
+    np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-13)
+
+
+def test_sqp_curvature_option():
+    """"auto" is the native curvature on the CPU, "jax" and the written-out form are not; a bad
+    name, or "native" with sqp_written_out, is refused naming the field."""
+    from jaxdetumble import sqp
+
+    assert sqp.native_curvature(jd.SolverOptions(algorithm="sqp"))
+    assert sqp.native_curvature(jd.SolverOptions(algorithm="sqp", sqp_curvature="native"))
+    assert not sqp.native_curvature(jd.SolverOptions(algorithm="sqp", sqp_curvature="jax"))
+    assert not sqp.native_curvature(jd.SolverOptions(algorithm="sqp", sqp_written_out=True))
+    with pytest.raises(ValueError, match="sqp_curvature='c'"):
+        jd.SolverOptions(sqp_curvature="c")
+    with pytest.raises(ValueError, match="sqp_written_out"):
+        jd.SolverOptions(sqp_curvature="native", sqp_written_out=True)
+
+
+def test_sqp_with_native_and_jax_curvature_alike():
+    """The SQP with the C++ curvature and with JAX's: the same steps and optimum (the matrix
+    is the same to rounding), on the paper scenario and on a target with a full inertia."""
+    paper = jd.load_scenario("paper")
+    rng = np.random.default_rng(11)
+    Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))  # the paper's moments about random axes
+    tilted = paper.replace(inertia=jnp.asarray(Q @ np.diag(np.linalg.eigvalsh(np.asarray(paper.inertia))) @ Q.T))
+    for sc in (paper, tilted):
+        sols = [jd.solve(sc, nodes=20, options=jd.SolverOptions(algorithm="sqp", sqp_curvature=c))
+                for c in ("native", "jax")]
+        assert all(bool(s.converged) for s in sols)
+        assert int(sols[0].stats.gn_iterations) == int(sols[1].stats.gn_iterations)
+        np.testing.assert_allclose(float(sols[0].cost), float(sols[1].cost), rtol=1e-10)
+        np.testing.assert_allclose(sols[0].states, sols[1].states, rtol=1e-7, atol=1e-8)

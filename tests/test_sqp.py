@@ -100,7 +100,8 @@ def test_reused_curvature_is_computed_every_kth_step(variants):
     s = _solver.init(problem, *_nlp.initial_guess(problem, sc), opts)
     assert _solver.init(problem, *_nlp.initial_guess(problem, sc), SQP).stored_curvature == ()
     step = jax.jit(lambda s: sqp.step(problem, opts, s))
-    fresh = jax.jit(lambda s: sqp.curvature(problem, s.Z.z, s.T.z, _nlp.local_model(problem, s.Z.z, s.T.z).r, s.lam))
+    fresh = jax.jit(lambda s: sqp.curvature(problem, s.Z.z, s.T.z, _nlp.local_model(problem, s.Z.z, s.T.z).r, s.lam,
+                                            native=sqp.native_curvature(opts)))
     for k in range(5):
         expected = fresh(s) if k % 2 == 0 else s.stored_curvature
         new = step(s)
@@ -148,14 +149,21 @@ def test_iteration_limit_is_reported(variants):
     assert "iteration" in sol.message.lower()
 
 
-@pytest.mark.parametrize("name, attitude, written_out, float32", [
-    ("time-weighted", "euler", False, False), ("time-weighted", "euler", True, False),
-    ("time-weighted", "quaternion", False, False), ("time-weighted", "euler", True, True)])
-def test_node_curvature_equals_interval_curvature(name, attitude, written_out, float32):
+@pytest.mark.parametrize("name, attitude, written_out, float32, native", [
+    ("time-weighted", "euler", False, False, False), ("time-weighted", "euler", True, False, False),
+    ("time-weighted", "quaternion", False, False, False), ("time-weighted", "euler", True, True, False),
+    ("time-weighted", "euler", False, False, True), ("time-weighted", "euler", False, True, True),
+    ("time-weighted", "quaternion", False, False, True)])
+def test_node_curvature_equals_interval_curvature(name, attitude, written_out, float32, native):
     """Trapezoidal's node-wise second-order terms (over the attitude form's
-    ``nonlinear_indices`` and the bilinear disturbance) against the full Hessians of the interval function (an
+    ``nonlinear_indices`` and the bilinear disturbance; ``native``: the Euler form's from C++,
+    the quaternion form's from JAX still) against the full Hessians of the interval function (an
     independent computation), with a free T (its border and corner too), for both forms;
     ``sqp_curvature_float32``'s to float32's rounding, returned in float64."""
+    from jaxdetumble import native as _native
+
+    if native and not (_native.available() and jax.default_backend() == "cpu"):
+        pytest.skip(f"native code not built here: {_native.build_error()}")
     sc = jd.load_scenario(name)
     nlp = _nlp.build_nlp(sc, "trapezoidal", 6, attitude)
     Z, zT = _nlp.initial_guess(nlp, sc)
@@ -165,7 +173,7 @@ def test_node_curvature_equals_interval_curvature(name, attitude, written_out, f
     @jax.jit
     def both(Z, zT, lam):
         d = _nlp.local_model(nlp, Z, zT)
-        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam, written_out, float32)
+        return _solver._curvature((nlp, Z, zT, d.r, lam)), sqp.curvature(nlp, Z, zT, d.r, lam, written_out, float32, native)
 
     ref, got = both(Z, zT, lam)
     scale = float(jnp.max(jnp.abs(ref[0])))

@@ -64,7 +64,7 @@ class Trapezoidal(Transcription):
             t=(-0.5 / nodes) * (F[:-1] + F[1:]) * T_scale / defect_scale[None])
 
     def curvature(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale, cost_scale, lam,
-                  written_out: bool = False):
+                  written_out: bool = False, native: bool = False):
         """The second-order terms of the exact Hessian of ``0.5 |r|^2 + lam^T c`` that
         Gauss-Newton drops, ``r^T d2r + lam^T d2c``, in the scaled variables of
         :mod:`jaxdetumble.local_model` (``lam`` (N, n_c) in its units), as block-tridiagonal
@@ -77,42 +77,52 @@ class Trapezoidal(Transcription):
         gradient (6 tangents for Euler angles, the other blocks by symmetry); ``F_dis``'s is
         constant (eq. 12 is bilinear in ``p, f``). The same matrix as the interval-wise Hessians
         (``solver._curvature``; tests/test_sqp.py) at a fraction of their cost. ``written_out``:
-        ``f`` from the form's ``state_derivative_written_out`` where it has one."""
+        ``f`` from the form's ``state_derivative_written_out`` where it has one; ``native``:
+        ``mu_j . f``'s Hessian and gradient from the form's ``state_derivative_hessian`` (C++ on
+        the CPU) where it has one."""
         n, s = self.node_dim, self.state_dim
-        nl = np.asarray(self.form.nonlinear_indices)
-        is_nl = np.zeros(n, bool)
-        is_nl[nl] = True
-        at = np.zeros(n, int)
-        at[nl] = np.arange(nl.size)  # where each nonlinear variable is among them
         a = jnp.sqrt(model.w2 * T / nodes / cost_scale)
         r_now = a * jax.vmap(lambda w: self._node(model, w)[1])(W)
         mult = jnp.full(nodes + 1, 2.0, W.dtype).at[0].set(1.0).at[-1].set(1.0)
         pad = jnp.zeros((1, lam.shape[1]), lam.dtype)
         mu = (jnp.concatenate([pad, lam]) + jnp.concatenate([lam, pad])) / defect_scale[None]
 
-        xdot = getattr(self.form, "state_derivative_written_out", None) if written_out else None
-        xdot = xdot or self.form.state_derivative
-
-        def dyn(w, mu_j):
-            return jnp.vdot(mu_j, xdot(w[:s], w[s:n], model))
+        hessian = getattr(self.form, "state_derivative_hessian", None) if native else None
+        if hessian is not None:
+            Hf, g = hessian(W[:, :s], W[:, s:n], mu, model)
+        else:
+            Hf, g = jax.vmap(lambda w, mu_j: self._dynamics_hessian(w, mu_j, model, written_out))(W, mu)
 
         def dis_r(w, r_j):
             return jnp.vdot(r_j, dis(w[:s], w[s:n]))
 
-        def node(w, r_j, mu_j, m_j):
-            def grad_at(v):  # the gradient, twice: the second is jacfwd's aux output
-                g = jax.grad(dyn)(w.at[nl].set(v), mu_j)
-                return g, g
-
-            G, g = jax.jacfwd(grad_at, has_aux=True)(w[nl])  # G[i, k] = d2 / dw_i dw_nl[k]
-            A = jnp.where(is_nl[None, :], G[:, at], 0.0)  # the nonlinear columns
-            Hf = A + A.T - jnp.where(is_nl[:, None] & is_nl[None, :], A, 0.0)
+        def node(w, r_j, m_j, Hf, g):
             K = skew(r_j[3:])  # d2 (r . F_dis) / dp df = [r_tau]^x
             Hd = jnp.zeros((n, n), W.dtype).at[0:3, s:s + 3].set(K).at[s:s + 3, 0:3].set(K.T)
             H = -0.5 * T / nodes * Hf + m_j * a * Hd
             e = m_j * a / (2 * T) * jax.grad(dis_r)(w, r_j) - g / (2 * nodes)
             return H, e, -m_j * a / (4 * T**2) * dis_r(w, r_j)
 
-        H, e, cTT = jax.vmap(node)(W, r_now, mu, mult)
+        H, e, cTT = jax.vmap(node)(W, r_now, mult, Hf, g)
         D = H * scale[None, :, None] * scale[None, None, :]
         return D, jnp.zeros((nodes, n, n), W.dtype), e * scale[None] * T_scale, jnp.sum(cTT) * T_scale**2
+
+    def _dynamics_hessian(self, w, mu_j, model: Model, written_out: bool):
+        """``(H, g)``: the Hessian (n, n) and gradient (n) of ``mu_j . f(w)`` at one node, by
+        forward mode over the form's ``nonlinear_indices`` on the reverse-mode gradient."""
+        n, s = self.node_dim, self.state_dim
+        nl = np.asarray(self.form.nonlinear_indices)
+        is_nl = np.zeros(n, bool)
+        is_nl[nl] = True
+        at = np.zeros(n, int)
+        at[nl] = np.arange(nl.size)  # where each nonlinear variable is among them
+        xdot = getattr(self.form, "state_derivative_written_out", None) if written_out else None
+        xdot = xdot or self.form.state_derivative
+
+        def grad_at(v):  # the gradient, twice: the second is jacfwd's aux output
+            g = jax.grad(lambda w: jnp.vdot(mu_j, xdot(w[:s], w[s:n], model)))(w.at[nl].set(v))
+            return g, g
+
+        G, g = jax.jacfwd(grad_at, has_aux=True)(w[nl])  # G[i, k] = d2 / dw_i dw_nl[k]
+        A = jnp.where(is_nl[None, :], G[:, at], 0.0)  # the nonlinear columns
+        return A + A.T - jnp.where(is_nl[:, None] & is_nl[None, :], A, 0.0), g
