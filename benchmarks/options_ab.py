@@ -2,7 +2,7 @@
 whose speed drifts needs.
 
     python -m benchmarks.options_ab --samples 32 --repeats 3 \\
-        'algorithm="sqp"' 'algorithm="sqp", sqp_curvature="jax"' 'algorithm="augmented-lagrangian"'
+        'algorithm="sqp"' 'algorithm="sqp", dynamics_derivatives="jax"' 'algorithm="augmented-lagrangian"'
 
 Each variant is a ``SolverOptions`` keyword list. Every variant's solve is compiled first
 (compile times reported); then each of ``--samples`` initial states of the default Monte-Carlo

@@ -87,6 +87,23 @@ class EulerAttitude:
         """``(xdot, d xdot / d[x, u])``, mostly written out (:mod:`jaxdetumble.dynamics`)."""
         return dynamics.state_derivative_jacobian(x, u, model.mass, model.inertia)
 
+    def state_derivative_jacobian_many(self, X, U, model):
+        """``(F, J)`` (K, 12), (K, 12, 18): :meth:`state_derivative_jacobian` at K nodes, the
+        ``psiddot`` rows from C++ (:func:`jaxdetumble.native.euler_jacobian_many`; the CPU
+        only), the kinematic and ``f/m`` rows written out."""
+        from jaxdetumble import native
+
+        PSI, V, PSIDOT = dynamics.PSI, dynamics.V, dynamics.PSIDOT
+        acc, Ja = native.euler_jacobian_many(jnp.concatenate([X[:, PSI], X[:, PSIDOT], U[:, 3:]], axis=1),
+                                             model.inertia)
+        F = jnp.concatenate([X[:, V], X[:, PSIDOT], U[:, :3] / model.mass, acc], axis=1)
+        eye, zero = jnp.eye(3, dtype=X.dtype), jnp.zeros((3, 3), X.dtype)
+        kinematic = jnp.block([[zero, zero, eye, zero, zero, zero], [zero, zero, zero, eye, zero, zero],
+                               [zero, zero, zero, zero, eye / model.mass, zero]])
+        z = jnp.zeros(X.shape[:1] + (3, 3), X.dtype)
+        rows = jnp.concatenate([z, Ja[..., 0:3], z, Ja[..., 3:6], z, Ja[..., 6:9]], axis=2)
+        return F, jnp.concatenate([jnp.broadcast_to(kinematic, X.shape[:1] + kinematic.shape), rows], axis=1)
+
     def state_derivative_hessian(self, X, U, mu, model):
         """``(H, g)`` (K, 18, 18), (K, 18): at each node ``w_j = [x_j, u_j]`` the Hessian and
         gradient in ``w`` of ``mu_j . xdot(w_j)`` (``mu`` (K, 12)), the ``psiddot`` rows'

@@ -5,9 +5,11 @@ steps of a few small library calls each, about 0.7-1.2 ms a problem for the pape
 18 x 18 whatever the batch (``benchmarks/step_profile.py``), while the arithmetic is about one
 MFLOP. ``native_banded.cc`` is the same recursion as one XLA FFI call (a loop over the batch in
 one C++ function, no Python and no per-block dispatch). ``native_euler.cc`` is the Euler-angle
-dynamics' second derivatives that the SQP's exact Hessian needs (:func:`euler_curvature_many`,
-``SolverOptions.sqp_curvature``): XLA's forward-over-reverse of them is about 0.6 of a 1.3 ms SQP
-step on the CPU. Both are built here into one library, the first time it is
+dynamics' derivatives in the solver's loop (``SolverOptions.dynamics_derivatives``): the second
+derivatives that the SQP's exact Hessian needs (:func:`euler_curvature_many`; XLA's
+forward-over-reverse of them was 0.6 of a 1.4 ms SQP step on the CPU) and the Jacobian of the
+Gauss-Newton model (:func:`euler_jacobian_many`). Both files are built here into one library,
+the first time it is
 used, with the system's C++ compiler (``$CXX``, else ``c++``, ``g++`` or ``clang++``) against the
 XLA FFI headers that jaxlib ships (``jax.ffi.include_dir()``), for this CPU (``-march=native``),
 and kept in a cache folder (``$JAXDETUMBLE_NATIVE_CACHE``, else ``$XDG_CACHE_HOME/jaxdetumble``
@@ -39,7 +41,8 @@ import numpy as np
 
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("native_banded.cc", "native_euler.cc"))
 # the calls, each for float64 and float32
-_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve", "euler_curvature")
+_KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve", "euler_curvature",
+          "euler_jacobian")
 _DTYPES = {np.dtype(np.float64): "f64", np.dtype(np.float32): "f32"}
 _TARGETS = [f"jaxdetumble_{kind}_{t}" for kind in _KINDS for t in _DTYPES.values()]
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
@@ -155,6 +158,16 @@ def least_squares_solve_many(G, A, B, d, R, D_extra=None, O_extra=None):
     return _call("least_squares_plus_solve", G, A, B, d, D_extra, O_extra, R)
 
 
+def _checked_dtype(q):
+    """``q``'s dtype, where the native code is built and takes it; else RuntimeError / ValueError."""
+    if not available():
+        raise RuntimeError(f"the native code is not available: {build_error()}")
+    dtype = np.dtype(q.dtype)
+    if dtype not in _DTYPES:
+        raise ValueError(f"dtype={dtype} must be float32 or float64")
+    return dtype
+
+
 def euler_curvature_many(q, mu, inertia):
     """``(H, g)``: the Hessian (..., K, 9, 9) and gradient (..., K, 9) of
     ``mu . psiddot(psi, psidot, tau)`` at each node's ``q = [psi, psidot, tau]`` (..., K, 9), for
@@ -162,12 +175,20 @@ def euler_curvature_many(q, mu, inertia):
     (..., 3, 3) (one for the K nodes; :func:`jaxdetumble.dynamics.euler_acceleration`), by
     second-order forward mode in C++ (``native_euler.cc``). float32 or float64; under ``vmap``
     the batch goes to the one call."""
-    if not available():
-        raise RuntimeError(f"the native code is not available: {build_error()}")
-    dtype = np.dtype(q.dtype)
-    if dtype not in _DTYPES:
-        raise ValueError(f"dtype={dtype} must be float32 or float64")
+    dtype = _checked_dtype(q)
     out = (jax.ShapeDtypeStruct(q.shape[:-1] + (9, 9), dtype), jax.ShapeDtypeStruct(q.shape, dtype))
     call = jax.ffi.ffi_call(f"jaxdetumble_euler_curvature_{_DTYPES[dtype]}", out,
                             vmap_method="broadcast_all")
     return call(q, mu.astype(dtype), inertia.astype(dtype))
+
+
+def euler_jacobian_many(q, inertia):
+    """``(f, J)``: ``psiddot`` (..., K, 3) and its Jacobian (..., K, 3, 9) in
+    ``q = [psi, psidot, tau]`` (..., K, 9) for the body inertia ``inertia`` (..., 3, 3)
+    (:func:`jaxdetumble.dynamics.state_derivative_jacobian`'s last rows), by first-order forward
+    mode in ``psi`` and the ``psidot`` and ``tau`` columns written out, in C++
+    (``native_euler.cc``). float32 or float64; under ``vmap`` the batch goes to the one call."""
+    dtype = _checked_dtype(q)
+    out = (jax.ShapeDtypeStruct(q.shape[:-1] + (3,), dtype), jax.ShapeDtypeStruct(q.shape[:-1] + (3, 9), dtype))
+    call = jax.ffi.ffi_call(f"jaxdetumble_euler_jacobian_{_DTYPES[dtype]}", out, vmap_method="broadcast_all")
+    return call(q, inertia.astype(dtype))

@@ -227,9 +227,11 @@ def stack_intervals(Z, zT):
     return jnp.concatenate([Z[:-1], Z[1:], jnp.broadcast_to(zT, (N, 1))], axis=1)
 
 
-def local_model(nlp: NLP, Z, zT):
+def local_model(nlp: NLP, Z, zT, native: bool = False):
     """The scaled Gauss-Newton model at (Z, zT) (:mod:`jaxdetumble.local_model`): residuals,
-    defects and Jacobians as :func:`interval_fn` would give them."""
+    defects and Jacobians as :func:`interval_fn` would give them (``native``: the dynamics'
+    Jacobians from the C++ where the transcription and attitude form have it; not
+    differentiable, for the solver's loop)."""
     W, T = nlp.unscale(Z, zT)
     return nlp.transcription.local_model(W, T, nlp.nodes, nlp.model, nlp.scale, nlp.T_scale,
-                                         nlp.defect_scale, nlp.cost_scale)
+                                         nlp.defect_scale, nlp.cost_scale, native)

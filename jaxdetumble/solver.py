@@ -64,7 +64,7 @@ from jaxdetumble.status import Status
 HESSIANS = ("gauss-newton", "exact", "auto")
 ALGORITHMS = ("augmented-lagrangian", "sqp")
 FALLBACKS = (None, "sqp")
-SQP_CURVATURES = ("auto", "jax", "native")
+DERIVATIVES = ("auto", "jax", "native")
 # The statuses that SolverOptions.fallback solves again (INFEASIBLE and NON_FINITE stand: the
 # SQP would report them too, after up to max_iterations more steps).
 FALLBACK_STATUSES = (Status.MAX_ITERATIONS, Status.STALLED)
@@ -201,12 +201,13 @@ class SolverOptions:
     # seed (benchmarks/RESULTS.md, session 31). Under vmap (the GPU's queue) the cond is a
     # select that computes the curvature at every step: no gain there.
     sqp_curvature_every: int = 1
-    # algorithm="sqp": how the curvature's dynamics part (the Euler-angle psiddot's second
-    # derivatives) is computed: "jax" (forward over reverse mode), "native" (C++ through XLA's FFI,
-    # jaxdetumble/native_euler.cc, on the CPU with the Euler-angle form; JAX elsewhere) or "auto"
-    # (the default): "native" on the CPU where it builds, unless sqp_written_out. Same matrix to
-    # rounding; on the CPU the SQP step 1.3 against 0.8 ms (benchmarks/RESULTS.md, session 32).
-    sqp_curvature: str = "auto"
+    # Where the solver's loop takes the Euler-angle dynamics' derivatives from (the Gauss-Newton
+    # model's Jacobian, both algorithms; the SQP's curvature): "jax" (forward and reverse mode),
+    # "native" (C++ through XLA's FFI, jaxdetumble/native_euler.cc, on the CPU with the Euler-angle
+    # form; JAX elsewhere) or "auto" (the default): "native" on the CPU where it builds (the SQP's
+    # curvature JAX's written-out form where sqp_written_out). The same values to rounding; on the
+    # CPU the SQP step 0.56 against 1.38 ms with the curvature native (benchmarks/RESULTS.md, 32).
+    dynamics_derivatives: str = "auto"
     debug: bool = False
 
     def __post_init__(self):
@@ -221,16 +222,16 @@ class SolverOptions:
 
             if not native.available():
                 raise ValueError(f"linear_solver='native' is not available here: {native.build_error()}")
-        if self.sqp_curvature not in SQP_CURVATURES:
-            raise ValueError(f"sqp_curvature={self.sqp_curvature!r} must be one of {SQP_CURVATURES}")
-        if self.sqp_curvature == "native":
+        if self.dynamics_derivatives not in DERIVATIVES:
+            raise ValueError(f"dynamics_derivatives={self.dynamics_derivatives!r} must be one of {DERIVATIVES}")
+        if self.dynamics_derivatives == "native":
             from jaxdetumble import native
 
             if not native.available():
-                raise ValueError(f"sqp_curvature='native' is not available here: {native.build_error()}")
+                raise ValueError(f"dynamics_derivatives='native' is not available here: {native.build_error()}")
             if self.sqp_written_out is True:
-                raise ValueError("sqp_curvature='native' and sqp_written_out=True both choose the curvature's "
-                                 "dynamics code: set one")
+                raise ValueError("dynamics_derivatives='native' and sqp_written_out=True both choose the SQP "
+                                 "curvature's dynamics code: set one")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
         for name in ("kernel_refine", "kernel_equilibrate", "kernel_least_squares", "sqp_written_out",
@@ -600,6 +601,17 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
     )
 
 
+def native_dynamics(opts: SolverOptions) -> bool:
+    """Whether the solver's loop takes the dynamics' derivatives from the C++ here
+    (``SolverOptions.dynamics_derivatives``): on the CPU where the native code builds, unless
+    ``"jax"``; the transcriptions use it where their attitude form has it (trapezoidal, Euler)."""
+    if opts.dynamics_derivatives == "jax":
+        return False
+    from jaxdetumble import native
+
+    return jax.default_backend() == "cpu" and native.available()
+
+
 def _no_curvature(Z0):
     """Zero curvature blocks ``(D, O, e, corner)`` for node blocks shaped like ``Z0``."""
     n, b = Z0.shape
@@ -615,7 +627,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
 
         return sqp.step(nlp, opts, s)
     lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
-    d = local_model(nlp, s.Z.z, s.T.z)
+    d = local_model(nlp, s.Z.z, s.T.z, native_dynamics(opts))
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
     gZ, gT = _gradient(nlp, d, s.lam, s.rho)
     kkt0 = jnp.maximum(_kkt(s.Z, gZ, lZ, uZ, 0.0), _kkt(s.T, gT, lT, uT, 0.0))

@@ -106,14 +106,9 @@ def _linearised_defects(d, dZ, dT):
 
 
 def native_curvature(opts) -> bool:
-    """Whether ``opts`` compute the curvature's dynamics part natively here
-    (``SolverOptions.sqp_curvature``): on the CPU, where the native code builds, for "native",
-    and for "auto" unless ``sqp_written_out``."""
-    if opts.sqp_curvature == "jax" or (opts.sqp_curvature == "auto" and opts.sqp_written_out):
-        return False
-    from jaxdetumble import native
-
-    return jax.default_backend() == "cpu" and native.available()
+    """Whether the curvature's dynamics part comes from the C++ here: where the dynamics'
+    derivatives do (:func:`jaxdetumble.solver.native_dynamics`), unless ``sqp_written_out``."""
+    return S.native_dynamics(opts) and not opts.sqp_written_out
 
 
 def curvature(nlp: NLP, Z, zT, r, lam, written_out: bool = False, float32: bool = False,
@@ -173,7 +168,7 @@ def step(nlp: NLP, opts, s):
     correction ``delta``, ``outer`` counts the barrier updates, ``rho`` stays 0: the multipliers
     are ``lam`` alone)."""
     lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
-    d = local_model(nlp, s.Z.z, s.T.z)
+    d = local_model(nlp, s.Z.z, s.T.z, S.native_dynamics(opts))
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
     # The gradients are linear in the multipliers: phi's objective part, the Lagrangian's and
     # the step's right-hand side from one residual gradient and two products J_c^T w.

@@ -10,6 +10,7 @@ import pytest
 
 import jaxdetumble as jd
 from jaxdetumble import banded, native, solver
+from jaxdetumble.solver import native_dynamics as _solver_native
 
 pytestmark = pytest.mark.skipif(not native.available() or jax.default_backend() != "cpu",
                                 reason=f"native solve not built here: {native.build_error()}")
@@ -174,7 +175,7 @@ def test_a_failed_build_is_logged_once_with_its_reason(monkeypatch, caplog):
     assert "uses the scan" in caplog.records[0].getMessage() and why in caplog.records[0].getMessage()
 
 
-# The Euler-angle dynamics' second derivatives (native_euler.cc, SolverOptions.sqp_curvature).
+# The Euler-angle dynamics' derivatives (native_euler.cc, SolverOptions.dynamics_derivatives).
 
 def _spd(rng):
     """A random symmetric positive definite inertia with random principal axes."""
@@ -215,6 +216,55 @@ def test_euler_curvature_matches_jax_hessian(K):
     np.testing.assert_allclose(H32, H_ref, rtol=1e-3, atol=1e-4 * scale)
 
 
+_native_jacobian = jax.jit(jax.vmap(native.euler_jacobian_many))
+_jax_jacobian = jax.jit(jax.vmap(jax.vmap(lambda q, I: (_acc(q, I), jax.jacfwd(_acc)(q, I)), in_axes=(0, None))))
+
+
+def _acc(q, inertia):
+    from jaxdetumble.dynamics import euler_acceleration
+
+    return euler_acceleration(q[:3], q[3:6], q[6:], inertia)
+
+
+@pytest.mark.parametrize("K", [1, 6, 51])
+def test_euler_jacobian_matches_jax(K):
+    """The C++ psiddot and its Jacobian in [psi, psidot, tau] (psi by forward mode, psidot and
+    tau written out) against jax.jacfwd of dynamics.euler_acceleration: problems with their own
+    full inertias in one batch, lane tails, float32."""
+    rng = np.random.default_rng(100 + K)
+    q = rng.normal(size=(2, K, 9))
+    q[..., 1] = rng.uniform(-1.4, 1.4, size=(2, K))
+    inertia = np.stack([_spd(rng) for _ in range(2)])
+    args = tuple(jnp.asarray(a) for a in (q, inertia))
+    (f, J), (f_ref, J_ref) = _native_jacobian(*args), _jax_jacobian(*args)
+    assert f.shape == (2, K, 3) and J.shape == (2, K, 3, 9)
+    scale = float(jnp.max(jnp.abs(J_ref)))
+    np.testing.assert_allclose(f, f_ref, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(f_ref))))
+    np.testing.assert_allclose(J, J_ref, rtol=1e-12, atol=1e-12 * scale)
+    f32, J32 = _native_jacobian(*(a.astype(jnp.float32) for a in args))
+    assert J32.dtype == jnp.float32
+    np.testing.assert_allclose(J32, J_ref, rtol=1e-3, atol=1e-4 * scale)
+
+
+def test_state_derivative_jacobian_many_matches_jax():
+    """EulerAttitude.state_derivative_jacobian_many (the Gauss-Newton model's dynamics with
+    the C++) against the JAX form the solver uses otherwise, state_derivative_jacobian, and
+    against jax.jacfwd of the dynamics."""
+    from jaxdetumble.attitude import EulerAttitude
+    from jaxdetumble.dynamics import state_derivative
+
+    rng = np.random.default_rng(6)
+    W = jnp.asarray(rng.normal(size=(9, 18)))
+    model = type("Model", (), dict(mass=jnp.asarray(37.0), inertia=jnp.asarray(_spd(rng))))
+    form = EulerAttitude()
+    F, J = jax.jit(lambda W: form.state_derivative_jacobian_many(W[:, :12], W[:, 12:], model))(W)
+    F_ref, J_ref = jax.vmap(lambda w: form.state_derivative_jacobian(w[:12], w[12:], model))(W)
+    J_fwd = jax.vmap(jax.jacfwd(lambda w: state_derivative(w[:12], w[12:], model.mass, model.inertia)))(W)
+    for ref in (J_ref, J_fwd):
+        np.testing.assert_allclose(J, ref, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(ref))))
+    np.testing.assert_allclose(F, F_ref, rtol=1e-13, atol=1e-13)
+
+
 def test_state_derivative_hessian_matches_jax():
     """EulerAttitude.state_derivative_hessian, the 18 x 18 node block the SQP's curvature
     takes (the psiddot rows native, the affine rows and the mass written out), against
@@ -232,30 +282,34 @@ def test_state_derivative_hessian_matches_jax():
     np.testing.assert_allclose(g, g_ref, rtol=1e-12, atol=1e-13)
 
 
-def test_sqp_curvature_option():
-    """"auto" is the native curvature on the CPU, "jax" and the written-out form are not; a bad
-    name, or "native" with sqp_written_out, is refused naming the field."""
+def test_dynamics_derivatives_option():
+    """"auto" is the native code on the CPU, "jax" is not; the SQP's curvature is native unless
+    written out; a bad name, or "native" with sqp_written_out, is refused naming the field."""
     from jaxdetumble import sqp
 
+    assert _solver_native(jd.SolverOptions()) and not _solver_native(jd.SolverOptions(dynamics_derivatives="jax"))
+    assert _solver_native(jd.SolverOptions(algorithm="sqp", sqp_written_out=True))
     assert sqp.native_curvature(jd.SolverOptions(algorithm="sqp"))
-    assert sqp.native_curvature(jd.SolverOptions(algorithm="sqp", sqp_curvature="native"))
-    assert not sqp.native_curvature(jd.SolverOptions(algorithm="sqp", sqp_curvature="jax"))
+    assert sqp.native_curvature(jd.SolverOptions(algorithm="sqp", dynamics_derivatives="native"))
+    assert not sqp.native_curvature(jd.SolverOptions(algorithm="sqp", dynamics_derivatives="jax"))
     assert not sqp.native_curvature(jd.SolverOptions(algorithm="sqp", sqp_written_out=True))
-    with pytest.raises(ValueError, match="sqp_curvature='c'"):
-        jd.SolverOptions(sqp_curvature="c")
+    with pytest.raises(ValueError, match="dynamics_derivatives='c'"):
+        jd.SolverOptions(dynamics_derivatives="c")
     with pytest.raises(ValueError, match="sqp_written_out"):
-        jd.SolverOptions(sqp_curvature="native", sqp_written_out=True)
+        jd.SolverOptions(dynamics_derivatives="native", sqp_written_out=True)
 
 
-def test_sqp_with_native_and_jax_curvature_alike():
-    """The SQP with the C++ curvature and with JAX's: the same steps and optimum (the matrix
-    is the same to rounding), on the paper scenario and on a target with a full inertia."""
+@pytest.mark.parametrize("algorithm", ["sqp", "augmented-lagrangian"])
+def test_solves_with_native_and_jax_derivatives_alike(algorithm):
+    """Both algorithms with the C++ derivatives (Jacobian; the SQP's curvature) and with JAX's:
+    the same steps and optimum (the same values to rounding), on the paper scenario and on a
+    target with a full inertia."""
     paper = jd.load_scenario("paper")
     rng = np.random.default_rng(11)
     Q, _ = np.linalg.qr(rng.normal(size=(3, 3)))  # the paper's moments about random axes
     tilted = paper.replace(inertia=jnp.asarray(Q @ np.diag(np.linalg.eigvalsh(np.asarray(paper.inertia))) @ Q.T))
     for sc in (paper, tilted):
-        sols = [jd.solve(sc, nodes=20, options=jd.SolverOptions(algorithm="sqp", sqp_curvature=c))
+        sols = [jd.solve(sc, nodes=20, options=jd.SolverOptions(algorithm=algorithm, dynamics_derivatives=c))
                 for c in ("native", "jax")]
         assert all(bool(s.converged) for s in sols)
         assert int(sols[0].stats.gn_iterations) == int(sols[1].stats.gn_iterations)

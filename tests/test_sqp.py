@@ -360,7 +360,7 @@ def test_infeasible_problem_is_reported(variants):
                                           ("line_search_steps", 2.5), ("fallback", "ipopt"),
                                           ("max_iterations", 2.5), ("beta_min", 1e-2),
                                           ("sqp_curvature_every", 0), ("sqp_curvature_every", 1.5),
-                                          ("sqp_curvature_every", True)])
+                                          ("sqp_curvature_every", True), ("dynamics_derivatives", "c++")])
 def test_bad_options_raise(field, value):
     with pytest.raises(ValueError, match=field):
         jd.SolverOptions(**{field: value})

@@ -86,10 +86,11 @@ class Transcription:
         return r, c, Jr, Jc
 
     def local_model(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale,
-                    cost_scale):
+                    cost_scale, native: bool = False):
         """The Gauss-Newton model (:mod:`jaxdetumble.local_model`) in scaled units: variables
         ``W / scale`` and ``T / T_scale``, defects divided by ``defect_scale`` (n_c,), residuals
-        by ``sqrt(cost_scale)``. This default scales :meth:`linearize`."""
+        by ``sqrt(cost_scale)``. This default scales :meth:`linearize` (JAX's derivatives of the
+        interval function; ``native`` is ignored)."""
         r, c, Jr, Jc = self.linearize(W, T, nodes, model)
         col = jnp.concatenate([scale, scale, T_scale[None]])[None, None]
         rs = 1.0 / jnp.sqrt(cost_scale)

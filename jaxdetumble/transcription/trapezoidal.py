@@ -45,12 +45,18 @@ class Trapezoidal(Transcription):
         return r, c
 
     def local_model(self, W, T, nodes: int, model: Model, scale, T_scale, defect_scale,
-                    cost_scale):
+                    cost_scale, native: bool = False):
         """Node-wise: each node's dynamics and disturbance are differentiated once (the
-        interval Jacobians are never formed; :class:`~jaxdetumble.local_model.NodeModel`)."""
+        interval Jacobians are never formed; :class:`~jaxdetumble.local_model.NodeModel`);
+        ``native``: the dynamics' from the form's ``state_derivative_jacobian_many`` (C++) where
+        it has one."""
         h = T / nodes
         X, U = W[:, :self.state_dim], W[:, self.state_dim:self.node_dim]
-        F, JF = jax.vmap(lambda x, u: self.form.state_derivative_jacobian(x, u, model))(X, U)
+        many = getattr(self.form, "state_derivative_jacobian_many", None) if native else None
+        if many is not None:
+            F, JF = many(X, U, model)
+        else:
+            F, JF = jax.vmap(lambda x, u: self.form.state_derivative_jacobian(x, u, model))(X, U)
         Fd, JD = jax.vmap(disturbance)(X, U), jax.vmap(disturbance_jacobian)(X, U)
         col, row = scale[None, None], 1.0 / defect_scale[None, :, None]
         E = jnp.eye(self.state_dim, self.node_dim, dtype=W.dtype)[None]
