@@ -199,7 +199,8 @@ class SolverOptions:
     # problem 1.14x faster, k = 3 1.22x (in one process, interleaved), 13.3 / 13.8 steps against
     # 13.2; k = 2 the same optima as k = 1 on 512 samples against IPOPT, 2046 of 2048 of another
     # seed (benchmarks/RESULTS.md, session 31). Under vmap (the GPU's queue) the cond is a
-    # select that computes the curvature at every step: no gain there.
+    # select that computes the curvature at every step: no gain there; nor on the CPU since the
+    # curvature is C++ there (dynamics_derivatives; 12.25 against 12.17 ms a problem, session 32).
     sqp_curvature_every: int = 1
     # Where the solver's loop takes the Euler-angle dynamics' derivatives from (the Gauss-Newton
     # model's Jacobian, both algorithms; the SQP's curvature): "jax" (forward and reverse mode),
