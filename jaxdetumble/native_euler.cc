@@ -1,9 +1,11 @@
-// The second derivatives of the Euler-angle dynamics (paper eq. 8-9) that the SQP's exact
-// Hessian needs (jaxdetumble.transcription.trapezoidal.Trapezoidal.curvature), as one XLA FFI
-// call on the CPU (sqp_curvature="native"; built and registered by jaxdetumble/native.py with
-// native_banded.cc).
+// The Euler-angle dynamics' derivatives (paper eq. 8-9) in the solver's loop, as XLA FFI calls on
+// the CPU (SolverOptions.dynamics_derivatives; built and registered by jaxdetumble/native.py with
+// native_banded.cc): psiddot's Jacobian for the Gauss-Newton model (jaxdetumble_euler_jacobian,
+// JacobianNodes) and the second derivatives that the SQP's exact Hessian needs
+// (jaxdetumble_euler_curvature, Nodes; jaxdetumble.transcription.trapezoidal.Trapezoidal.curvature).
 //
-// Per node, with q = [psi, psidot, tau] (9) and the multipliers mu (3) of the psiddot rows,
+// The curvature: per node, with q = [psi, psidot, tau] (9) and the multipliers mu (3) of the
+// psiddot rows,
 //
 //   phi(q) = mu . psiddot(psi, psidot, tau),   psiddot = N^-1 (omegadot - Ndot psidot),
 //   omegadot = R I^-1 (R^T tau - w_b x I w_b),  w_b = R^T N psidot = E psidot,
@@ -19,7 +21,7 @@
 // from them exactly (d2 phi / dtau2 = d2 phi / dtau dpsidot = 0).
 //
 //   q: (..., K, 9), mu: (..., K, 3), I: (..., 3, 3) (one inertia for the K nodes),
-//   H: (..., K, 9, 9), g: (..., K, 9).
+//   H: (..., K, 9, 9), g: (..., K, 9);  the Jacobian: q, I -> psiddot (..., K, 3), J (..., K, 3, 9).
 
 #include <algorithm>
 #include <cmath>
