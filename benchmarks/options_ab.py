@@ -26,14 +26,16 @@ import numpy as np
 
 import jaxdetumble as jd
 from jaxdetumble.batch import _motion_from_states, _set_fields
+from jaxdetumble.solver import options_from_strings
 
 
 def _options(text: str) -> jd.SolverOptions:
-    """``SolverOptions`` from a keyword list such as ``'algorithm="sqp", line_search_steps=3'``."""
+    """``SolverOptions`` from a keyword list such as ``'algorithm="sqp", line_search_steps=3'``
+    (comma-separated ``NAME=VALUE`` pairs, :func:`jaxdetumble.solver.options_from_strings`; the
+    fields not named are ``SolverOptions()``'s)."""
     try:
-        return jd.SolverOptions(**eval(f"dict({text})", {"__builtins__": {}}, {"dict": dict, "None": None,
-                                                                               "True": True, "False": False}))
-    except (SyntaxError, NameError, TypeError) as err:
+        return options_from_strings(text.split(","), "cpu")
+    except ValueError as err:
         raise SystemExit(f"variant {text!r}: {err}") from None
 
 

@@ -62,6 +62,19 @@ def _euler_torque(R, omega, omegadot, inertia):
     return I_w @ omegadot + jnp.cross(omega, I_w @ omega)
 
 
+def _psiddot_variables(X, U):
+    """``[psi, psidot, tau]`` (K, 9) of the Euler form's nodes: what ``psiddot`` depends on."""
+    return jnp.concatenate([X[:, dynamics.PSI], X[:, dynamics.PSIDOT], U[:, 3:]], axis=1)
+
+
+def _spread(B, axis):
+    """(..., 9, ...) over ``[psi, psidot, tau]`` -> (..., 18, ...) over ``[p, psi, v, psidot, f,
+    tau]`` along ``axis``: zeros at ``p``, ``v`` and ``f``."""
+    parts = jnp.split(B, 3, axis=axis)
+    zero = jnp.zeros_like(parts[0])
+    return jnp.concatenate([zero, parts[0], zero, parts[1], zero, parts[2]], axis=axis)
+
+
 @dataclasses.dataclass(frozen=True)
 class EulerAttitude:
     """z-y-x Euler angles (paper eq. 7-9); singular at beta = +-pi/2."""
@@ -93,16 +106,13 @@ class EulerAttitude:
         only), the kinematic and ``f/m`` rows written out."""
         from jaxdetumble import native
 
-        PSI, V, PSIDOT = dynamics.PSI, dynamics.V, dynamics.PSIDOT
-        acc, Ja = native.euler_jacobian_many(jnp.concatenate([X[:, PSI], X[:, PSIDOT], U[:, 3:]], axis=1),
-                                             model.inertia)
-        F = jnp.concatenate([X[:, V], X[:, PSIDOT], U[:, :3] / model.mass, acc], axis=1)
+        acc, Ja = native.euler_jacobian_many(_psiddot_variables(X, U), model.inertia)
+        F = jnp.concatenate([X[:, dynamics.V], X[:, dynamics.PSIDOT], U[:, :3] / model.mass, acc], axis=1)
         eye, zero = jnp.eye(3, dtype=X.dtype), jnp.zeros((3, 3), X.dtype)
         kinematic = jnp.block([[zero, zero, eye, zero, zero, zero], [zero, zero, zero, eye, zero, zero],
                                [zero, zero, zero, zero, eye / model.mass, zero]])
-        z = jnp.zeros(X.shape[:1] + (3, 3), X.dtype)
-        rows = jnp.concatenate([z, Ja[..., 0:3], z, Ja[..., 3:6], z, Ja[..., 6:9]], axis=2)
-        return F, jnp.concatenate([jnp.broadcast_to(kinematic, X.shape[:1] + kinematic.shape), rows], axis=1)
+        kinematic = jnp.broadcast_to(kinematic, X.shape[:1] + kinematic.shape)
+        return F, jnp.concatenate([kinematic, _spread(Ja, 2)], axis=1)
 
     def state_derivative_hessian(self, X, U, mu, model):
         """``(H, g)`` (K, 18, 18), (K, 18): at each node ``w_j = [x_j, u_j]`` the Hessian and
@@ -111,20 +121,13 @@ class EulerAttitude:
         only), the other rows' (affine) first derivatives written out."""
         from jaxdetumble import native
 
-        PSI, PSIDOT = dynamics.PSI, dynamics.PSIDOT
-        q = jnp.concatenate([X[:, PSI], X[:, PSIDOT], U[:, 3:]], axis=1)
-        H9, g9 = native.euler_curvature_many(q, mu[:, 9:12], model.inertia)  # xdot[9:12] = psiddot
+        # xdot[9:12] = psiddot
+        H9, g9 = native.euler_curvature_many(_psiddot_variables(X, U), mu[:, 9:12], model.inertia)
         z3 = jnp.zeros(X.shape[:1] + (3,), X.dtype)
         # w = [p, psi, v, psidot, f, tau]: psiddot's variables are psi, psidot and tau
         g = jnp.concatenate([z3, g9[:, 0:3], mu[:, 0:3], mu[:, 3:6] + g9[:, 3:6], mu[:, 6:9] / model.mass,
                              g9[:, 6:9]], axis=1)
-
-        def spread(B, axis):  # 9 -> 18 along axis, zeros at p, v and f
-            parts = jnp.split(B, 3, axis=axis)
-            zero = jnp.zeros_like(parts[0])
-            return jnp.concatenate([zero, parts[0], zero, parts[1], zero, parts[2]], axis=axis)
-
-        return spread(spread(H9, 1), 2), g
+        return _spread(_spread(H9, 1), 2), g
 
     def initial_state(self, scenario):
         return scenario.x0

@@ -81,7 +81,7 @@ def _build() -> ctypes.CDLL:
     srcs = [source.read_bytes() for source in SOURCES]
     key = hashlib.sha256(b"".join(srcs) + jaxlib.__version__.encode() + _cpu_flags().encode()
                          + " ".join(FLAGS).encode()).hexdigest()[:16]
-    lib = cache_dir() / f"native_banded_{key}.so"
+    lib = cache_dir() / f"native_{key}.so"
     if not lib.exists():
         cxx = _compiler()
         if cxx is None:
@@ -128,17 +128,26 @@ def build_error() -> str | None:
     return _library()[1]
 
 
-def _call(kind, *args):
-    """The native call ``kind`` on ``args`` (the last the right-hand sides, whose shape and
-    dtype the solution has), the batch of a ``vmap`` passed to the one call."""
+def _ffi(kind, dtype, shapes, *args):
+    """The native call ``kind`` on ``args`` cast to ``dtype`` (float32 or float64), returning
+    arrays of ``shapes`` (one shape, or a tuple of them); the batch of a ``vmap`` passed to the
+    one call. RuntimeError where the native code is not built, ValueError for another dtype."""
     if not available():
-        raise RuntimeError(f"the native solve is not available: {build_error()}")
-    dtype = np.dtype(args[-1].dtype)
+        raise RuntimeError(f"the native code is not available: {build_error()}")
+    dtype = np.dtype(dtype)
     if dtype not in _DTYPES:
         raise ValueError(f"dtype={dtype} must be float32 or float64")
-    out = jax.ShapeDtypeStruct(args[-1].shape, dtype)
-    call = jax.ffi.ffi_call(f"jaxdetumble_{kind}_{_DTYPES[dtype]}", out, vmap_method="broadcast_all")
+    several = isinstance(shapes[0], tuple)
+    out = tuple(jax.ShapeDtypeStruct(s, dtype) for s in (shapes if several else (shapes,)))
+    call = jax.ffi.ffi_call(f"jaxdetumble_{kind}_{_DTYPES[dtype]}", out if several else out[0],
+                            vmap_method="broadcast_all")
     return call(*(a.astype(dtype) for a in args))
+
+
+def _call(kind, *args):
+    """:func:`_ffi` for a solve: the last argument the right-hand sides, whose shape and dtype
+    the solution has."""
+    return _ffi(kind, args[-1].dtype, args[-1].shape, *args)
 
 
 def solve_many(D, O, R):
@@ -158,16 +167,6 @@ def least_squares_solve_many(G, A, B, d, R, D_extra=None, O_extra=None):
     return _call("least_squares_plus_solve", G, A, B, d, D_extra, O_extra, R)
 
 
-def _checked_dtype(q):
-    """``q``'s dtype, where the native code is built and takes it; else RuntimeError / ValueError."""
-    if not available():
-        raise RuntimeError(f"the native code is not available: {build_error()}")
-    dtype = np.dtype(q.dtype)
-    if dtype not in _DTYPES:
-        raise ValueError(f"dtype={dtype} must be float32 or float64")
-    return dtype
-
-
 def euler_curvature_many(q, mu, inertia):
     """``(H, g)``: the Hessian (..., K, 9, 9) and gradient (..., K, 9) of
     ``mu . psiddot(psi, psidot, tau)`` at each node's ``q = [psi, psidot, tau]`` (..., K, 9), for
@@ -175,11 +174,7 @@ def euler_curvature_many(q, mu, inertia):
     (..., 3, 3) (one for the K nodes; :func:`jaxdetumble.dynamics.euler_acceleration`), by
     second-order forward mode in C++ (``native_euler.cc``). float32 or float64; under ``vmap``
     the batch goes to the one call."""
-    dtype = _checked_dtype(q)
-    out = (jax.ShapeDtypeStruct(q.shape[:-1] + (9, 9), dtype), jax.ShapeDtypeStruct(q.shape, dtype))
-    call = jax.ffi.ffi_call(f"jaxdetumble_euler_curvature_{_DTYPES[dtype]}", out,
-                            vmap_method="broadcast_all")
-    return call(q, mu.astype(dtype), inertia.astype(dtype))
+    return _ffi("euler_curvature", q.dtype, (q.shape[:-1] + (9, 9), q.shape), q, mu, inertia)
 
 
 def euler_jacobian_many(q, inertia):
@@ -188,7 +183,4 @@ def euler_jacobian_many(q, inertia):
     (:func:`jaxdetumble.dynamics.state_derivative_jacobian`'s last rows), by first-order forward
     mode in ``psi`` and the ``psidot`` and ``tau`` columns written out, in C++
     (``native_euler.cc``). float32 or float64; under ``vmap`` the batch goes to the one call."""
-    dtype = _checked_dtype(q)
-    out = (jax.ShapeDtypeStruct(q.shape[:-1] + (3,), dtype), jax.ShapeDtypeStruct(q.shape[:-1] + (3, 9), dtype))
-    call = jax.ffi.ffi_call(f"jaxdetumble_euler_jacobian_{_DTYPES[dtype]}", out, vmap_method="broadcast_all")
-    return call(q, inertia.astype(dtype))
+    return _ffi("euler_jacobian", q.dtype, (q.shape[:-1] + (3,), q.shape[:-1] + (3, 9)), q, inertia)

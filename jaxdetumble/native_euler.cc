@@ -145,11 +145,13 @@ inline void SinCos(V x, int i, Jet<V, O>& s, Jet<V, O>& c) {
   }
 }
 
-// The sines and cosines of psi = (alpha, beta, gamma) and R = Rz(alpha) Ry(beta) Rx(gamma)
-// (jaxdetumble.rotations.rotation_entries), as jets in psi.
+// The sines and cosines of psi = (alpha, beta, gamma), R = Rz(alpha) Ry(beta) Rx(gamma)
+// (jaxdetumble.rotations.rotation_entries) and the products that N = [[0, -sa, ca cb], [0, ca,
+// sa cb], [1, 0, -sb]] and N^-1 = [[ci sb, si sb, 1], [-sa, ca, 0], [ci, si, 0]] are made of
+// (ci = ca / cb, si = sa / cb), as jets in psi.
 template <typename T, typename V, int O>
 struct Attitude {
-  Jet<V, O> sa, ca, sb, cb, sg, cg, R[9];
+  Jet<V, O> sa, ca, sb, cb, sg, cg, R[9], cacb, sacb, ci, si;
 
   explicit Attitude(const V* psi) {
     SinCos<T>(psi[0], 0, sa, ca), SinCos<T>(psi[1], 1, sb, cb), SinCos<T>(psi[2], 2, sg, cg);
@@ -157,6 +159,9 @@ struct Attitude {
     R[0] = ca * cb, R[1] = ca * ss - sa * cg, R[2] = ca * sc + sa * sg;
     R[3] = sa * cb, R[4] = sa * ss + ca * cg, R[5] = sa * sc - ca * sg;
     R[6] = -sb, R[7] = cb * sg, R[8] = cb * cg;
+    cacb = R[0], sacb = R[3];
+    const Jet<V, O> icb = Reciprocal(cb);
+    ci = ca * icb, si = sa * icb;
   }
 };
 
@@ -208,12 +213,11 @@ void Nodes(const V* q, const V* mu, const V* I, const V* Iinv, V* H, V* g) {
   using J2 = Jet<V, 2>;
   const Attitude<T, V, 2> at(q);
   const J2 &sa = at.sa, &ca = at.ca, &sb = at.sb, &cb = at.cb, &sg = at.sg, &cg = at.cg;
-  const J2* R = at.R;
+  const J2 *R = at.R, &cacb = at.cacb, &sacb = at.sacb, &ci = at.ci, &si = at.si;
   const J2 &cbsg = R[7], &cbcg = R[8];
   const V* pd = q + 3;
   const V zero{};
-  // nu = N^-T mu, N^-1 = [[ca sb / cb, sa sb / cb, 1], [-sa, ca, 0], [ca / cb, sa / cb, 0]]
-  const J2 icb = Reciprocal(cb), ci = ca * icb, si = sa * icb;
+  // nu = N^-T mu
   const J2 m = mu[0] * sb + Constant(mu[2]);
   const J2 nu[3] = {m * ci - mu[1] * sa, m * si + mu[1] * ca, Constant(mu[0])};
   J2 Rnu[3], kap[3], Rt_tau[3];
@@ -239,7 +243,6 @@ void Nodes(const V* q, const V* mu, const V* I, const V* Iinv, V* H, V* g) {
     P[3 * i + 2] = Ki[0];
   }
   // M = E^T P - [dN/dalpha^T nu, dN/dbeta^T nu, 0]^T (jaxdetumble.rotations.rate_partials_entries)
-  const J2 cacb = ca * cb, sacb = sa * cb;
   const J2 da[3] = {Constant(zero), -(ca * nu[0] + sa * nu[1]), cacb * nu[1] - sacb * nu[0]};
   const J2 db2 = -(sb * (ca * nu[0] + sa * nu[1]) + cb * nu[2]);
   for (int j = 0; j < 3; ++j) {
@@ -291,10 +294,9 @@ void JacobianNodes(const V* q, const V* I, const V* Iinv, V* f, V* J) {
   using J1 = Jet<V, 1>;
   const Attitude<T, V, 1> at(q);
   const J1 &sa = at.sa, &ca = at.ca, &sb = at.sb, &cb = at.cb, &sg = at.sg, &cg = at.cg;
-  const J1* R = at.R;
+  const J1 *R = at.R, &cacb = at.cacb, &sacb = at.sacb, &ci = at.ci, &si = at.si;
   const V *pd = q + 3, *tau = q + 6;
-  // omega = N psidot, N = [[0, -sa, ca cb], [0, ca, sa cb], [1, 0, -sb]]; w_b = R^T omega
-  const J1 cacb = ca * cb, sacb = sa * cb;
+  // omega = N psidot; w_b = R^T omega
   const J1 omega[3] = {cacb * pd[2] - sa * pd[1], ca * pd[1] + sacb * pd[2], Constant<1>(pd[0]) - sb * pd[2]};
   J1 wb[3], Iw[3], Rt_tau[3], rb[3], y[3];
   JetMtv(R, omega, wb);
@@ -308,8 +310,7 @@ void JacobianNodes(const V* q, const V* I, const V* Iinv, V* f, V* J) {
   const V p01 = pd[0] * pd[1], p12 = pd[1] * pd[2];
   const J1 n02 = -(sacb * pd[0] + ca * sb * pd[1]), n12 = cacb * pd[0] - sa * sb * pd[1];
   const J1 Nq[3] = {n02 * pd[2] - ca * p01, n12 * pd[2] - sa * p01, -(cb * p12)};
-  // psiddot = N^-1 (R y - Ndot psidot), N^-1 = [[ca sb / cb, sa sb / cb, 1], [-sa, ca, 0], [ca / cb, sa / cb, 0]]
-  const J1 icb = Reciprocal(cb), ci = ca * icb, si = sa * icb;
+  // psiddot = N^-1 (R y - Ndot psidot)
   J1 x[3];
   for (int i = 0; i < 3; ++i) x[i] = R[3 * i] * y[0] + R[3 * i + 1] * y[1] + R[3 * i + 2] * y[2] - Nq[i];
   const J1 acc[3] = {ci * sb * x[0] + si * sb * x[1] + x[2], ca * x[1] - sa * x[0], ci * x[0] + si * x[1]};
@@ -318,14 +319,13 @@ void JacobianNodes(const V* q, const V* I, const V* Iinv, V* f, V* J) {
     for (int k = 0; k < 3; ++k) J[9 * i + k] = acc[i].g[k];
   }
   // The psidot and tau columns, from the values.
-  V Rv[9], RT[9], Ni[9], E[9], G[9], A[9], B[9];
+  V Rv[9], RT[9], G[9], A[9], B[9];
   for (int i = 0; i < 9; ++i) Rv[i] = R[i].v;
   for (int i = 0; i < 3; ++i)
     for (int j = 0; j < 3; ++j) RT[3 * i + j] = Rv[3 * j + i];
   const V zero{}, one = zero + 1;
-  const V Ni_[9] = {ci.v * sb.v, si.v * sb.v, one, -sa.v, ca.v, zero, ci.v, si.v, zero};
-  const V E_[9] = {-sb.v, zero, one, R[7].v, cg.v, zero, R[8].v, -sg.v, zero};
-  for (int i = 0; i < 9; ++i) Ni[i] = Ni_[i], E[i] = E_[i];
+  const V Ni[9] = {ci.v * sb.v, si.v * sb.v, one, -sa.v, ca.v, zero, ci.v, si.v, zero};
+  const V E[9] = {-sb.v, zero, one, R[7].v, cg.v, zero, R[8].v, -sg.v, zero};
   MatMul(Rv, Iinv, A);  // R I^-1
   MatMul(A, RT, B);     // R I^-1 R^T
   V D[9];

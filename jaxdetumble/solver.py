@@ -218,21 +218,17 @@ class SolverOptions:
             raise ValueError(f"hessian={self.hessian!r} must be one of {HESSIANS}")
         if self.linear_solver not in banded.METHODS:
             raise ValueError(f"linear_solver={self.linear_solver!r} must be one of {banded.METHODS}")
-        if self.linear_solver == "native":
-            from jaxdetumble import native
-
-            if not native.available():
-                raise ValueError(f"linear_solver='native' is not available here: {native.build_error()}")
         if self.dynamics_derivatives not in DERIVATIVES:
             raise ValueError(f"dynamics_derivatives={self.dynamics_derivatives!r} must be one of {DERIVATIVES}")
-        if self.dynamics_derivatives == "native":
-            from jaxdetumble import native
+        for name in ("linear_solver", "dynamics_derivatives"):
+            if getattr(self, name) == "native":
+                from jaxdetumble import native
 
-            if not native.available():
-                raise ValueError(f"dynamics_derivatives='native' is not available here: {native.build_error()}")
-            if self.sqp_written_out is True:
-                raise ValueError("dynamics_derivatives='native' and sqp_written_out=True both choose the SQP "
-                                 "curvature's dynamics code: set one")
+                if not native.available():
+                    raise ValueError(f"{name}='native' is not available here: {native.build_error()}")
+        if self.dynamics_derivatives == "native" and self.sqp_written_out is True:
+            raise ValueError("dynamics_derivatives='native' and sqp_written_out=True both choose the SQP "
+                             "curvature's dynamics code: set one")
         if self.kernel_warps not in banded_kernel.WARPS:
             raise ValueError(f"kernel_warps={self.kernel_warps!r} must be one of {banded_kernel.WARPS}")
         for name in ("kernel_refine", "kernel_equilibrate", "kernel_least_squares", "sqp_written_out",

@@ -10,6 +10,7 @@ import pytest
 
 import jaxdetumble as jd
 from jaxdetumble import banded, native, solver
+from jaxdetumble.dynamics import euler_acceleration
 from jaxdetumble.solver import native_dynamics as _solver_native
 
 pytestmark = pytest.mark.skipif(not native.available() or jax.default_backend() != "cpu",
@@ -184,8 +185,6 @@ def _spd(rng):
 
 
 def _phi(q, mu, inertia):
-    from jaxdetumble.dynamics import euler_acceleration
-
     return jnp.vdot(mu, euler_acceleration(q[:3], q[3:6], q[6:], inertia))
 
 
@@ -221,8 +220,6 @@ _jax_jacobian = jax.jit(jax.vmap(jax.vmap(lambda q, I: (_acc(q, I), jax.jacfwd(_
 
 
 def _acc(q, inertia):
-    from jaxdetumble.dynamics import euler_acceleration
-
     return euler_acceleration(q[:3], q[3:6], q[6:], inertia)
 
 
