@@ -100,6 +100,18 @@ class EulerAttitude:
         """``(xdot, d xdot / d[x, u])``, mostly written out (:mod:`jaxdetumble.dynamics`)."""
         return dynamics.state_derivative_jacobian(x, u, model.mass, model.inertia)
 
+    def state_derivative_many(self, X, U, model):
+        """``F`` (K, 12): :meth:`state_derivative` at K nodes, ``psiddot`` from C++
+        (:func:`jaxdetumble.native.euler_acceleration_many`; the CPU only)."""
+        from jaxdetumble import native
+
+        acc = native.euler_acceleration_many(_psiddot_variables(X, U), model.inertia)
+        return self._rates(X, U, model, acc)
+
+    def _rates(self, X, U, model, acc):
+        """``[v, psidot, f / m, psiddot]`` (K, 12) at K nodes with ``psiddot`` ``acc`` (K, 3)."""
+        return jnp.concatenate([X[:, dynamics.V], X[:, dynamics.PSIDOT], U[:, :3] / model.mass, acc], axis=1)
+
     def state_derivative_jacobian_many(self, X, U, model):
         """``(F, J)`` (K, 12), (K, 12, 18): :meth:`state_derivative_jacobian` at K nodes, the
         ``psiddot`` rows from C++ (:func:`jaxdetumble.native.euler_jacobian_many`; the CPU
@@ -107,7 +119,7 @@ class EulerAttitude:
         from jaxdetumble import native
 
         acc, Ja = native.euler_jacobian_many(_psiddot_variables(X, U), model.inertia)
-        F = jnp.concatenate([X[:, dynamics.V], X[:, dynamics.PSIDOT], U[:, :3] / model.mass, acc], axis=1)
+        F = self._rates(X, U, model, acc)
         eye, zero = jnp.eye(3, dtype=X.dtype), jnp.zeros((3, 3), X.dtype)
         kinematic = jnp.block([[zero, zero, eye, zero, zero, zero], [zero, zero, zero, eye, zero, zero],
                                [zero, zero, zero, zero, eye / model.mass, zero]])

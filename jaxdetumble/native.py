@@ -8,7 +8,8 @@ one C++ function, no Python and no per-block dispatch). ``native_euler.cc`` is t
 dynamics' derivatives in the solver's loop (``SolverOptions.dynamics_derivatives``): the second
 derivatives that the SQP's exact Hessian needs (:func:`euler_curvature_many`; XLA's
 forward-over-reverse of them was 0.6 of a 1.4 ms SQP step on the CPU) and the Jacobian of the
-Gauss-Newton model (:func:`euler_jacobian_many`). Both files are built here into one library,
+Gauss-Newton model (:func:`euler_jacobian_many`), and ``psiddot`` alone for the line search's
+residuals (:func:`euler_acceleration_many`). Both files are built here into one library,
 the first time it is
 used, with the system's C++ compiler (``$CXX``, else ``c++``, ``g++`` or ``clang++``) against the
 XLA FFI headers that jaxlib ships (``jax.ffi.include_dir()``), for this CPU (``-march=native``),
@@ -42,7 +43,7 @@ import numpy as np
 SOURCES = tuple(Path(__file__).with_name(name) for name in ("native_banded.cc", "native_euler.cc"))
 # the calls, each for float64 and float32
 _KINDS = ("banded_solve", "least_squares_solve", "least_squares_plus_solve", "euler_curvature",
-          "euler_jacobian")
+          "euler_jacobian", "euler_acceleration")
 _DTYPES = {np.dtype(np.float64): "f64", np.dtype(np.float32): "f32"}
 _TARGETS = [f"jaxdetumble_{kind}_{t}" for kind in _KINDS for t in _DTYPES.values()]
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
@@ -184,3 +185,11 @@ def euler_jacobian_many(q, inertia):
     mode in ``psi`` and the ``psidot`` and ``tau`` columns written out, in C++
     (``native_euler.cc``). float32 or float64; under ``vmap`` the batch goes to the one call."""
     return _ffi("euler_jacobian", q.dtype, (q.shape[:-1] + (3,), q.shape[:-1] + (3, 9)), q, inertia)
+
+
+def euler_acceleration_many(q, inertia):
+    """``psiddot`` (..., K, 3) at ``q = [psi, psidot, tau]`` (..., K, 9) for the body inertia
+    ``inertia`` (..., 3, 3) (:func:`jaxdetumble.dynamics.euler_acceleration`), in C++
+    (``native_euler.cc``; the values of :func:`euler_jacobian_many` without its Jacobian).
+    float32 or float64; under ``vmap`` the batch goes to the one call."""
+    return _ffi("euler_acceleration", q.dtype, q.shape[:-1] + (3,), q, inertia)

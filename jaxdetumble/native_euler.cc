@@ -44,10 +44,11 @@ struct Lanes {
   typedef T V __attribute__((vector_size(32)));
 };
 
-// A value with its gradient (and for order O = 2 its Hessian) in the kV variables, for kLanes
-// nodes.
+// A value with its gradient (order O = 1) and Hessian (O = 2) in the kV variables, for kLanes
+// nodes (O = 0: the value alone).
 template <typename V, int O>
 struct Jet {
+  static constexpr int kG = O >= 1 ? kV : 0;  // the gradient's entries in use
   V v, g[kV], h[O == 2 ? kP : 1];
 };
 
@@ -55,7 +56,7 @@ template <int O = 2, typename V>
 inline Jet<V, O> Constant(V c) {
   Jet<V, O> r;
   r.v = c;
-  for (int i = 0; i < kV; ++i) r.g[i] = V{};
+  for (int i = 0; i < Jet<V, O>::kG; ++i) r.g[i] = V{};
   if constexpr (O == 2)
     for (int k = 0; k < kP; ++k) r.h[k] = V{};
   return r;
@@ -65,7 +66,7 @@ template <typename V, int O>
 inline Jet<V, O> operator+(const Jet<V, O>& a, const Jet<V, O>& b) {
   Jet<V, O> r;
   r.v = a.v + b.v;
-  for (int i = 0; i < kV; ++i) r.g[i] = a.g[i] + b.g[i];
+  for (int i = 0; i < Jet<V, O>::kG; ++i) r.g[i] = a.g[i] + b.g[i];
   if constexpr (O == 2)
     for (int k = 0; k < kP; ++k) r.h[k] = a.h[k] + b.h[k];
   return r;
@@ -75,7 +76,7 @@ template <typename V, int O>
 inline Jet<V, O> operator-(const Jet<V, O>& a, const Jet<V, O>& b) {
   Jet<V, O> r;
   r.v = a.v - b.v;
-  for (int i = 0; i < kV; ++i) r.g[i] = a.g[i] - b.g[i];
+  for (int i = 0; i < Jet<V, O>::kG; ++i) r.g[i] = a.g[i] - b.g[i];
   if constexpr (O == 2)
     for (int k = 0; k < kP; ++k) r.h[k] = a.h[k] - b.h[k];
   return r;
@@ -86,7 +87,7 @@ template <typename V, int O>
 inline Jet<V, O> operator*(V c, const Jet<V, O>& a) {
   Jet<V, O> r;
   r.v = c * a.v;
-  for (int i = 0; i < kV; ++i) r.g[i] = c * a.g[i];
+  for (int i = 0; i < Jet<V, O>::kG; ++i) r.g[i] = c * a.g[i];
   if constexpr (O == 2)
     for (int k = 0; k < kP; ++k) r.h[k] = c * a.h[k];
   return r;
@@ -106,7 +107,7 @@ template <typename V, int O>
 inline Jet<V, O> operator*(const Jet<V, O>& a, const Jet<V, O>& b) {
   Jet<V, O> r;
   r.v = a.v * b.v;
-  for (int i = 0; i < kV; ++i) r.g[i] = a.v * b.g[i] + b.v * a.g[i];
+  for (int i = 0; i < Jet<V, O>::kG; ++i) r.g[i] = a.v * b.g[i] + b.v * a.g[i];
   if constexpr (O == 2)
     for (int i = 0, k = 0; i < kV; ++i)
       for (int j = i; j < kV; ++j, ++k)
@@ -119,7 +120,7 @@ template <typename V, int O>
 inline Jet<V, O> Chain(const Jet<V, O>& a, V f, V f1, V f2) {
   Jet<V, O> r;
   r.v = f;
-  for (int i = 0; i < kV; ++i) r.g[i] = f1 * a.g[i];
+  for (int i = 0; i < Jet<V, O>::kG; ++i) r.g[i] = f1 * a.g[i];
   if constexpr (O == 2)
     for (int i = 0, k = 0; i < kV; ++i)
       for (int j = i; j < kV; ++j, ++k) r.h[k] = f1 * a.h[k] + f2 * a.g[i] * a.g[j];
@@ -138,7 +139,7 @@ inline void SinCos(V x, int i, Jet<V, O>& s, Jet<V, O>& c) {
   V sx, cx;
   for (int l = 0; l < Lanes<T>::kLanes; ++l) sx[l] = std::sin(x[l]), cx[l] = std::cos(x[l]);
   s = Constant<O>(sx), c = Constant<O>(cx);
-  s.g[i] = cx, c.g[i] = -sx;
+  if constexpr (O >= 1) s.g[i] = cx, c.g[i] = -sx;
   if constexpr (O == 2) {
     const int k = i * kV - i * (i - 1) / 2;  // (i, i) in the packed rows
     s.h[k] = -sx, c.h[k] = -cx;
@@ -283,6 +284,49 @@ inline void MatMul(const V* A, const V* B, V* C) {
     for (int j = 0; j < 3; ++j) C[3 * i + j] = A[3 * i] * B[j] + A[3 * i + 1] * B[3 + j] + A[3 * i + 2] * B[6 + j];
 }
 
+// psiddot = N^-1 (R I^-1 (R^T tau - w_b x I w_b) - Ndot psidot) at kLanes nodes' q = [psi,
+// psidot, tau] (jaxdetumble.dynamics.euler_acceleration), as jets of order O in psi, with the
+// intermediates that the Jacobian's other columns are written from.
+template <typename T, typename V, int O>
+struct Acceleration {
+  using Jt = Jet<V, O>;
+  Attitude<T, V, O> at;
+  Jt wb[3], Iw[3], acc[3];
+
+  Acceleration(const V* q, const V* I, const V* Iinv) : at(q) {
+    const Jt &sa = at.sa, &ca = at.ca, &sb = at.sb, &cb = at.cb;
+    const Jt *R = at.R, &cacb = at.cacb, &sacb = at.sacb, &ci = at.ci, &si = at.si;
+    const V *pd = q + 3, *tau = q + 6;
+    // omega = N psidot; w_b = R^T omega
+    const Jt omega[3] = {cacb * pd[2] - sa * pd[1], ca * pd[1] + sacb * pd[2], Constant<O>(pd[0]) - sb * pd[2]};
+    Jt Rt_tau[3], rb[3], y[3];
+    JetMtv(R, omega, wb);
+    ConstMv(I, wb, Iw);
+    JetMtv(R, tau, Rt_tau);
+    rb[0] = Rt_tau[0] - (wb[1] * Iw[2] - wb[2] * Iw[1]);
+    rb[1] = Rt_tau[1] - (wb[2] * Iw[0] - wb[0] * Iw[2]);
+    rb[2] = Rt_tau[2] - (wb[0] * Iw[1] - wb[1] * Iw[0]);
+    ConstMv(Iinv, rb, y);
+    // Ndot psidot (jaxdetumble.rotations.rate_matrix_dot)
+    const V p01 = pd[0] * pd[1], p12 = pd[1] * pd[2];
+    const Jt n02 = -(sacb * pd[0] + ca * sb * pd[1]), n12 = cacb * pd[0] - sa * sb * pd[1];
+    const Jt Nq[3] = {n02 * pd[2] - ca * p01, n12 * pd[2] - sa * p01, -(cb * p12)};
+    // psiddot = N^-1 (R y - Ndot psidot)
+    Jt x[3];
+    for (int i = 0; i < 3; ++i) x[i] = R[3 * i] * y[0] + R[3 * i + 1] * y[1] + R[3 * i + 2] * y[2] - Nq[i];
+    acc[0] = ci * sb * x[0] + si * sb * x[1] + x[2];
+    acc[1] = ca * x[1] - sa * x[0];
+    acc[2] = ci * x[0] + si * x[1];
+  }
+};
+
+// kLanes nodes: psiddot (3) alone (the line search's residuals).
+template <typename T, typename V>
+void AccelerationNodes(const V* q, const V* I, const V* Iinv, V* f) {
+  const Acceleration<T, V, 0> a(q, I, Iinv);
+  for (int i = 0; i < 3; ++i) f[i] = a.acc[i].v;
+}
+
 // kLanes nodes: psiddot (3) and its Jacobian J (3 x 9, row-major) in q = [psi, psidot, tau]
 // (jaxdetumble.dynamics.state_derivative_jacobian's last rows): the psi columns by first-order
 // forward mode, the psidot and tau columns written out from the values,
@@ -291,29 +335,12 @@ inline void MatMul(const V* A, const V* B, V* C) {
 //   d psiddot / d psidot = N^-1 (-R I^-1 ([w_b]^x I - [I w_b]^x) E - d(Ndot psidot)/d psidot).
 template <typename T, typename V>
 void JacobianNodes(const V* q, const V* I, const V* Iinv, V* f, V* J) {
-  using J1 = Jet<V, 1>;
-  const Attitude<T, V, 1> at(q);
-  const J1 &sa = at.sa, &ca = at.ca, &sb = at.sb, &cb = at.cb, &sg = at.sg, &cg = at.cg;
-  const J1 *R = at.R, &cacb = at.cacb, &sacb = at.sacb, &ci = at.ci, &si = at.si;
-  const V *pd = q + 3, *tau = q + 6;
-  // omega = N psidot; w_b = R^T omega
-  const J1 omega[3] = {cacb * pd[2] - sa * pd[1], ca * pd[1] + sacb * pd[2], Constant<1>(pd[0]) - sb * pd[2]};
-  J1 wb[3], Iw[3], Rt_tau[3], rb[3], y[3];
-  JetMtv(R, omega, wb);
-  ConstMv(I, wb, Iw);
-  JetMtv(R, tau, Rt_tau);
-  rb[0] = Rt_tau[0] - (wb[1] * Iw[2] - wb[2] * Iw[1]);
-  rb[1] = Rt_tau[1] - (wb[2] * Iw[0] - wb[0] * Iw[2]);
-  rb[2] = Rt_tau[2] - (wb[0] * Iw[1] - wb[1] * Iw[0]);
-  ConstMv(Iinv, rb, y);
-  // Ndot psidot (jaxdetumble.rotations.rate_matrix_dot)
-  const V p01 = pd[0] * pd[1], p12 = pd[1] * pd[2];
-  const J1 n02 = -(sacb * pd[0] + ca * sb * pd[1]), n12 = cacb * pd[0] - sa * sb * pd[1];
-  const J1 Nq[3] = {n02 * pd[2] - ca * p01, n12 * pd[2] - sa * p01, -(cb * p12)};
-  // psiddot = N^-1 (R y - Ndot psidot)
-  J1 x[3];
-  for (int i = 0; i < 3; ++i) x[i] = R[3 * i] * y[0] + R[3 * i + 1] * y[1] + R[3 * i + 2] * y[2] - Nq[i];
-  const J1 acc[3] = {ci * sb * x[0] + si * sb * x[1] + x[2], ca * x[1] - sa * x[0], ci * x[0] + si * x[1]};
+  const Acceleration<T, V, 1> a(q, I, Iinv);
+  const auto& at = a.at;
+  const auto &sa = at.sa, &ca = at.ca, &sb = at.sb, &cb = at.cb, &sg = at.sg, &cg = at.cg;
+  const auto *R = at.R, &ci = at.ci, &si = at.si;
+  const auto *wb = a.wb, *Iw = a.Iw, *acc = a.acc;
+  const V* pd = q + 3;
   for (int i = 0; i < 3; ++i) {
     f[i] = acc[i].v;
     for (int k = 0; k < 3; ++k) J[9 * i + k] = acc[i].g[k];
@@ -367,7 +394,7 @@ void Problem(int64_t K, const T* q, const T* a, const T* I, T* X, T* Y, Kernel k
   constexpr int L = Lanes<T>::kLanes;
   T Iinv_[9];
   Inverse3(I, Iinv_);
-  V Iv[9], Iinv[9], qv[9], av[kA > 0 ? kA : 1], Xv[kX], Yv[kY];
+  V Iv[9], Iinv[9], qv[9], av[kA > 0 ? kA : 1], Xv[kX], Yv[kY > 0 ? kY : 1];
   for (int i = 0; i < 9; ++i) Iv[i] = V{} + I[i], Iinv[i] = V{} + Iinv_[i];
   for (int64_t k0 = 0; k0 < K; k0 += L) {
     const int n = static_cast<int>(std::min<int64_t>(L, K - k0));
@@ -428,9 +455,22 @@ ffi::Error EulerJacobianImpl(ffi::Buffer<dtype> q, ffi::Buffer<dtype> I, ffi::Re
                             });
 }
 
+// psiddot (..., K, 3).
+template <ffi::DataType dtype>
+ffi::Error EulerAccelerationImpl(ffi::Buffer<dtype> q, ffi::Buffer<dtype> I, ffi::ResultBuffer<dtype> f) {
+  using T = ffi::NativeType<dtype>;
+  return Batch<T, 0, 3, 0>(q.typed_data(), Size(q), nullptr, 0, I.typed_data(), Size(I), f->typed_data(),
+                           Size(*f), nullptr, 0,
+                           [](const auto* q, const auto*, const auto* I, const auto* Iinv, auto* f, auto*) {
+                             AccelerationNodes<T>(q, I, Iinv, f);
+                           });
+}
+
 }  // namespace
 
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_euler_curvature_f64, EulerCurvatureImpl<ffi::DataType::F64>);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_euler_curvature_f32, EulerCurvatureImpl<ffi::DataType::F32>);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_euler_jacobian_f64, EulerJacobianImpl<ffi::DataType::F64>);
 XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_euler_jacobian_f32, EulerJacobianImpl<ffi::DataType::F32>);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_euler_acceleration_f64, EulerAccelerationImpl<ffi::DataType::F64>);
+XLA_FFI_DEFINE_HANDLER_SYMBOL(jaxdetumble_euler_acceleration_f32, EulerAccelerationImpl<ffi::DataType::F32>);

@@ -190,15 +190,17 @@ def _guess_time(nlp: NLP, scenario):
     return jnp.clip(jnp.where(nlp.w1 > 0, T_star, T_hi), T_lo, T_hi)
 
 
-def _intervals(nlp: NLP, Z, zT):
+def _intervals(nlp: NLP, Z, zT, native: bool = False):
     """``(r, c)`` of all N intervals at the scaled point (Z, zT), physical units."""
     W, T = nlp.unscale(Z, zT)
-    return nlp.transcription.residuals(W, T, nlp.nodes, nlp.model)
+    return nlp.transcription.residuals(W, T, nlp.nodes, nlp.model, native)
 
 
-def scaled_residuals(nlp: NLP, Z, zT):
-    """``(r, c)`` as :func:`interval_fn` gives them, for all intervals at once."""
-    r, c = _intervals(nlp, Z, zT)
+def scaled_residuals(nlp: NLP, Z, zT, native: bool = False):
+    """``(r, c)`` as :func:`interval_fn` gives them, for all intervals at once; ``native``: the
+    dynamics in C++ where the transcription and attitude form have them (the solver's line
+    search on the CPU, :func:`jaxdetumble.solver.native_dynamics`; no derivative rule)."""
+    r, c = _intervals(nlp, Z, zT, native)
     return r / jnp.sqrt(nlp.cost_scale), c / nlp.defect_scale[None]
 
 

@@ -451,8 +451,9 @@ def _merit(nlp: NLP, r, c, Z, zT, lam, rho, beta):
 
 
 def _log_barrier(z, lo, hi):
+    """``sum log(z - lo) + log(hi - z)`` over the free variables, one log a variable."""
     free = hi > lo
-    return jnp.sum(jnp.where(free, jnp.log(jnp.where(free, z - lo, 1.0)) + jnp.log(jnp.where(free, hi - z, 1.0)), 0.0))
+    return jnp.sum(jnp.log(jnp.where(free, (z - lo) * (hi - z), 1.0)))
 
 
 def _kkt(box: Box, g, lo, hi, beta):
@@ -624,7 +625,8 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
 
         return sqp.step(nlp, opts, s)
     lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
-    d = local_model(nlp, s.Z.z, s.T.z, native_dynamics(opts))
+    native = native_dynamics(opts)
+    d = local_model(nlp, s.Z.z, s.T.z, native)
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
     gZ, gT = _gradient(nlp, d, s.lam, s.rho)
     kkt0 = jnp.maximum(_kkt(s.Z, gZ, lZ, uZ, 0.0), _kkt(s.T, gT, lT, uT, 0.0))
@@ -681,7 +683,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
 
     def trial(a):
         Zt, zTt = s.Z.z + a * dZ, s.T.z + a * dT
-        r_t, c_t = scaled_residuals(nlp, Zt, zTt)
+        r_t, c_t = scaled_residuals(nlp, Zt, zTt, native)
         return _merit(nlp, r_t, c_t, Zt, zTt, lam, rho, beta)
 
     def passes(merits, a):

@@ -168,7 +168,8 @@ def step(nlp: NLP, opts, s):
     correction ``delta``, ``outer`` counts the barrier updates, ``rho`` stays 0: the multipliers
     are ``lam`` alone)."""
     lZ, uZ, lT, uT = nlp.lower, nlp.upper, nlp.T_lower, nlp.T_upper
-    d = local_model(nlp, s.Z.z, s.T.z, S.native_dynamics(opts))
+    native = S.native_dynamics(opts)
+    d = local_model(nlp, s.Z.z, s.T.z, native)
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
     # The gradients are linear in the multipliers: phi's objective part, the Lagrangian's and
     # the step's right-hand side from one residual gradient and two products J_c^T w.
@@ -218,7 +219,7 @@ def step(nlp: NLP, opts, s):
 
     def judge(a):
         Zt, zTt = s.Z.z + a * dZ, s.T.z + a * dT
-        r_t, c_t = scaled_residuals(nlp, Zt, zTt)
+        r_t, c_t = scaled_residuals(nlp, Zt, zTt, native)
         th, ph = jnp.sum(jnp.abs(c_t)), _objective(nlp, r_t, Zt, zTt, beta)
         switch = (slope < 0) & (a * (-slope) ** _S_PHI > theta ** _S_THETA)
         f_type = switch & (theta <= theta_min)

@@ -241,6 +241,43 @@ def test_euler_jacobian_matches_jax(K):
     f32, J32 = _native_jacobian(*(a.astype(jnp.float32) for a in args))
     assert J32.dtype == jnp.float32
     np.testing.assert_allclose(J32, J_ref, rtol=1e-3, atol=1e-4 * scale)
+    # psiddot alone (the line search's residuals): the same values, from its own kernel
+    acc = _native_acceleration(*args)
+    assert acc.shape == (2, K, 3)
+    np.testing.assert_allclose(acc, f_ref, rtol=1e-12, atol=1e-12 * float(jnp.max(jnp.abs(f_ref))))
+    acc32 = _native_acceleration(*(a.astype(jnp.float32) for a in args))
+    assert acc32.dtype == jnp.float32
+    np.testing.assert_allclose(acc32, f_ref, rtol=1e-3, atol=1e-4 * float(jnp.max(jnp.abs(f_ref))))
+
+
+_native_acceleration = jax.jit(jax.vmap(native.euler_acceleration_many))
+
+
+@pytest.mark.parametrize("method", ["trapezoidal", "hermite-simpson"])
+def test_native_residuals_match_jax(method):
+    """nlp.scaled_residuals with the C++ dynamics (the solver's line search on the CPU) against
+    JAX's, for a target with a full inertia, one point and a vmapped batch of trial points (the
+    line search's shorter trials); a transcription without them (Hermite-Simpson) ignores the
+    flag."""
+    from jaxdetumble import nlp as _nlp
+
+    rng = np.random.default_rng(12)
+    paper = jd.load_scenario("paper")
+    sc = paper.replace(inertia=jnp.asarray(_spd(rng)), mass=jnp.asarray(61.0))
+    p = _nlp.build_nlp(sc, method, 9)
+    Z0, zT = _nlp.initial_guess(p, sc)
+    Z = Z0 + 0.05 * jnp.asarray(rng.normal(size=Z0.shape))
+    res = jax.jit(lambda Z, native: _nlp.scaled_residuals(p, Z, zT, native), static_argnums=1)
+    (r, c), (r_ref, c_ref) = res(Z, True), res(Z, False)
+    np.testing.assert_allclose(r, r_ref, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(c, c_ref, rtol=1e-12, atol=1e-12)
+    many = jax.jit(jax.vmap(lambda a: _nlp.scaled_residuals(p, Z + a * Z0, zT, True)))
+    alphas = jnp.asarray([0.5, 0.25, 0.125])
+    r_b, c_b = many(alphas)
+    for i, a in enumerate(alphas):
+        r_ref, c_ref = res(Z + a * Z0, False)
+        np.testing.assert_allclose(r_b[i], r_ref, rtol=1e-13, atol=1e-13)
+        np.testing.assert_allclose(c_b[i], c_ref, rtol=1e-12, atol=1e-12)
 
 
 def test_state_derivative_jacobian_many_matches_jax():

@@ -67,8 +67,9 @@ class Transcription:
     def interval(self, wk, wk1, h, model: Model):
         raise NotImplementedError
 
-    def residuals(self, W, T, nodes: int, model: Model):
-        """``(r, c)`` of every interval (N, m), physical units (vmapped :meth:`interval`)."""
+    def residuals(self, W, T, nodes: int, model: Model, native: bool = False):
+        """``(r, c)`` of every interval (N, m), physical units (vmapped :meth:`interval`;
+        ``native``, C++ dynamics where a transcription has them, unused here)."""
         h = T / nodes
         return jax.vmap(lambda a, b: self.interval(a, b, h, model))(W[:-1], W[1:])
 

@@ -35,11 +35,16 @@ class Trapezoidal(Transcription):
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([dis(xk, uk), dis(xk1, uk1)])
         return r, defect
 
-    def residuals(self, W, T, nodes: int, model: Model):
-        """Node-wise: each node's dynamics and disturbance evaluated once."""
+    def residuals(self, W, T, nodes: int, model: Model, native: bool = False):
+        """Node-wise: each node's dynamics and disturbance evaluated once; ``native``: the
+        dynamics from the form's ``state_derivative_many`` (C++) where it has one."""
         h = T / nodes
-        F, Fd = jax.vmap(lambda w: self._node(model, w))(W)
-        X = W[:, :self.state_dim]
+        X, U = W[:, :self.state_dim], W[:, self.state_dim:self.node_dim]
+        many = getattr(self.form, "state_derivative_many", None) if native else None
+        if many is not None:
+            F, Fd = many(X, U, model), jax.vmap(dis)(X, U)
+        else:
+            F, Fd = jax.vmap(lambda w: self._node(model, w))(W)
         c = X[1:] - X[:-1] - 0.5 * h * (F[:-1] + F[1:])
         r = jnp.sqrt(model.w2 * h) * jnp.concatenate([Fd[:-1], Fd[1:]], axis=1)
         return r, c
