@@ -456,13 +456,23 @@ def _log_barrier(z, lo, hi):
     return jnp.sum(jnp.log(jnp.where(free, (z - lo) * (hi - z), 1.0)))
 
 
-def _kkt(box: Box, g, lo, hi, beta):
-    """Max KKT error of the barrier problem for one group: |g - zl + zu|, |slack*z - beta|."""
+def _kkt_both(box: Box, g, lo, hi, beta):
+    """Max KKT error of one group, ``|g - zl + zu|``, ``|slack * z - b|``, at ``b = 0`` (the
+    original problem's) and at ``b = beta`` (the barrier problem's), from one pass."""
     free = hi > lo
-    stat = jnp.where(free, g - box.zl + box.zu, 0.0)
-    comp_l = jnp.where(free, (box.z - lo) * box.zl - beta, 0.0)
-    comp_u = jnp.where(free, (hi - box.z) * box.zu - beta, 0.0)
-    return jnp.maximum(jnp.max(jnp.abs(stat)), jnp.maximum(jnp.max(jnp.abs(comp_l)), jnp.max(jnp.abs(comp_u))))
+    stat = jnp.max(jnp.abs(jnp.where(free, g - box.zl + box.zu, 0.0)))
+    comp_l, comp_u = (box.z - lo) * box.zl, (hi - box.z) * box.zu
+    off = lambda comp, b: jnp.max(jnp.where(free, jnp.abs(comp - b), 0.0))
+    err = lambda b: jnp.maximum(stat, jnp.maximum(off(comp_l, b), off(comp_u, b)))
+    return err(0.0), err(beta)
+
+
+def kkt_errors(nlp: NLP, s, gZ, gT, beta):
+    """``(kkt0, kkt_b)``: the KKT error of the original problem (``beta = 0``) and of the barrier
+    problem at ``beta``, over the node blocks and T (gradients ``gZ``, ``gT``)."""
+    z0, zb = _kkt_both(s.Z, gZ, nlp.lower, nlp.upper, beta)
+    t0, tb = _kkt_both(s.T, gT, nlp.T_lower, nlp.T_upper, beta)
+    return jnp.maximum(z0, t0), jnp.maximum(zb, tb)
 
 
 def _barrier_gradient(box: Box, g, lo, hi, beta):
@@ -629,8 +639,7 @@ def step(nlp: NLP, opts: SolverOptions, s: SolverState) -> SolverState:
     d = local_model(nlp, s.Z.z, s.T.z, native)
     cmax = jnp.max(jnp.abs(d.c * nlp.defect_scale[None]))  # SI units
     gZ, gT = _gradient(nlp, d, s.lam, s.rho)
-    kkt0 = jnp.maximum(_kkt(s.Z, gZ, lZ, uZ, 0.0), _kkt(s.T, gT, lT, uT, 0.0))
-    kkt_b = jnp.maximum(_kkt(s.Z, gZ, lZ, uZ, s.beta), _kkt(s.T, gT, lT, uT, s.beta))
+    kkt0, kkt_b = kkt_errors(nlp, s, gZ, gT, s.beta)
     finite = jnp.isfinite(kkt0) & jnp.isfinite(cmax)
     # The gradient holds rho * c, c a difference of O(1) numbers: its rounding error, about
     # eps * rho, is the stationarity attainable at this penalty.

@@ -176,9 +176,8 @@ def step(nlp: NLP, opts, s):
     fZ, fT = S._objective_gradient(nlp, d)
     (lZ_, lT_), (cZ, cT) = d.defect_gradient(s.lam), d.defect_gradient(d.c)
     gZ, gT = fZ + lZ_, fT + lT_  # Lagrangian gradient
-    kkt0 = jnp.maximum(S._kkt(s.Z, gZ, lZ, uZ, 0.0), S._kkt(s.T, gT, lT, uT, 0.0))
-    kkt_b = jnp.maximum(jnp.maximum(S._kkt(s.Z, gZ, lZ, uZ, s.beta), S._kkt(s.T, gT, lT, uT, s.beta)),
-                        jnp.max(jnp.abs(d.c)))
+    kkt0, kkt_b = S.kkt_errors(nlp, s, gZ, gT, s.beta)
+    kkt_b = jnp.maximum(kkt_b, jnp.max(jnp.abs(d.c)))
     finite = jnp.isfinite(kkt0) & jnp.isfinite(cmax)
     converged = finite & (kkt0 <= opts.kkt_tol) & (cmax <= opts.constraint_tol)
 
