@@ -86,6 +86,22 @@ def inertia_correction(ok, delta, raised):
             jnp.logical_not(ok))
 
 
+def damping_update(ok, accept, delta, raised, ls_start, line_search_steps):
+    """``(delta, raised, ls_start)`` for the next step: :func:`inertia_correction` after the
+    factorisation (``ok``); after a line search that failed (``ok``, not ``accept``) the next
+    step (the same point and matrix) goes on backtracking from ``ls_start * 0.5 **
+    line_search_steps``, down to ``LS_MIN``; below it ``delta`` is raised (x10, at least 1e-8),
+    held for the step after it as after a failed factorisation, and the backtracking starts
+    again from the full length."""
+    delta_new, raised_new = inertia_correction(ok, delta, raised)
+    shorter = ls_start * 0.5 ** line_search_steps
+    go_on = ok & ~accept & (shorter >= LS_MIN)
+    exhausted = ok & ~accept & ~go_on
+    delta_new = jnp.where(exhausted, jnp.maximum(10.0 * delta, 1e-8), delta_new)
+    delta_new = jnp.where(go_on, delta, delta_new)
+    return delta_new, raised_new | exhausted, jnp.where(go_on, shorter, 1.0)
+
+
 def regularisation(nlp: NLP, opts) -> jax.Array:
     """The KKT system's ``rho``: ``sqp_rho``, times ``objective_curvature / CURVATURE_REF`` where
     that exceeds 1. The step meets the linearised defects only to ``dlam / rho``, so ``rho`` must
@@ -245,15 +261,7 @@ def step(nlp: NLP, opts, s):
     entry = jnp.stack([(1 - _GAMMA) * theta, phi - _GAMMA * theta])
     filt = jnp.where(accept & ~f_type[j], filt.at[:, slot].set(entry), filt)
 
-    # Inertia correction: raised after a failed factorisation (or a line search failed to LS_MIN).
-    mu, raised = inertia_correction(ok, s.mu, s.delta_raised)
-    # A failed line search: the next step (the same point and matrix) goes on backtracking from
-    # where this one stopped, down to LS_MIN; below it the damping is raised and it starts again.
-    shorter = s.ls_start * 0.5 ** opts.line_search_steps
-    go_on = ok & ~accept & (shorter >= LS_MIN)
-    mu = jnp.where(ok & ~accept & ~go_on, jnp.maximum(10.0 * s.mu, 1e-8), mu)
-    mu = jnp.where(go_on, s.mu, mu)
-    ls_start = jnp.where(go_on, shorter, 1.0)
+    mu, raised, ls_start = damping_update(ok, accept, s.mu, s.delta_raised, s.ls_start, opts.line_search_steps)
     stalled = mu > opts.mu_max
     # Stalled far from feasibility: the linearised defects could not be reduced within the box.
     infeasible = stalled & (cmax > INFEASIBLE_DEFECT)

@@ -330,6 +330,38 @@ def test_inertia_correction_is_held_after_a_raise():
     assert got[-1] == 0.0 and got[7] == got[6] == pytest.approx(8e-4 / 9 * 8)
 
 
+def test_damping_after_failed_line_searches():
+    """``damping_update`` over a sequence of steps (factorisation ok, line search accepted):
+    failed line searches go on backtracking (delta unchanged, the start halved
+    line_search_steps times) until the start would fall below LS_MIN; then delta rises x10 and
+    is held for the success after it, as after a failed factorisation; against the rule
+    written out here."""
+    steps = 3
+    seq = [(True, True), (True, False), (True, False), (True, False), (True, False), (True, True),
+           (True, True), (False, False), (True, True), (True, True)]
+    delta, raised, start = 1e-3, False, 1.0
+    w, held, st, got, want = 1e-3, False, 1.0, [], []
+    for ok, accept in seq:
+        delta, raised, start = (float(a) for a in sqp.damping_update(
+            jnp.asarray(ok), jnp.asarray(accept), jnp.asarray(delta), jnp.asarray(raised), jnp.asarray(start), steps))
+        got.append((delta, start))
+        if not ok:
+            w, held, st = (1e-4 if w == 0 else 8 * w), True, 1.0
+        elif not accept and st * 0.5**steps >= sqp.LS_MIN:
+            held, st = False, st * 0.5**steps
+        elif not accept:
+            w, held, st = max(10 * w, 1e-8), True, 1.0
+        else:
+            w, held, st = (w if held else w / 3), False, 1.0
+        want.append((w, st))
+    np.testing.assert_allclose(got, want, rtol=1e-15)
+    # lowered once (1e-3 / 3), three shortened starts (1/8, 1/64, 1/512), then the fourth failure
+    # raises delta x10, held for one success
+    assert [g[1] for g in got[1:5]] == [0.125, 0.125**2, 0.125**3, 1.0]
+    assert got[3][0] == pytest.approx(1e-3 / 3) and got[4][0] == got[5][0] == pytest.approx(1e-2 / 3)
+    assert got[6][0] == pytest.approx(1e-2 / 9)
+
+
 def test_hard_sample_takes_about_ipopts_iterations(solved):
     """Sample 3446 of the default distribution (seed 0), N = 20: its Hessian is indefinite for
     many steps, and with ``delta`` lowered right after each raise every other factorisation
