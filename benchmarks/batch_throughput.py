@@ -77,9 +77,11 @@ def add_option_arguments(ap):
                     help="SolverOptions.sqp_curvature_float32=True: the SQP's curvature in float32")
     ap.add_argument("--line-search-steps", type=int, default=None,
                     help="SolverOptions.line_search_steps (trial lengths a step)")
+    # banded.METHODS written out: jax is not imported before the arguments are read (the host
+    # device count is set first); tests/test_docs.py holds the two equal
     ap.add_argument("--linear-solver", default=None, choices=("auto", "scan", "cyclic", "lanes", "fused", "native"),
                     help="SolverOptions.linear_solver (default: SolverOptions' default, auto: the "
-                         "fused kernel on a GPU, the scan elsewhere)")
+                         "fused kernel on a GPU, the native C++ on the CPU where it builds, else the scan)")
 
 
 def _parse(argv):

@@ -59,3 +59,17 @@ def test_api_reference_names_every_field(cls):
     missing = [f.name for f in dataclasses.fields(cls)
                if not f.name.startswith("_") and f"`{f.name}`" not in section]
     assert not missing, f"docs/API.md, section {cls.__name__}: fields {missing} not documented"
+
+
+def test_benchmark_linear_solver_choices_are_the_methods():
+    """benchmarks/batch_throughput.py writes banded.METHODS out (it reads its arguments before
+    jax is imported): the two must agree."""
+    import argparse
+
+    from benchmarks.batch_throughput import add_option_arguments
+    from jaxdetumble import banded
+
+    ap = argparse.ArgumentParser()
+    add_option_arguments(ap)
+    action = next(a for a in ap._actions if a.dest == "linear_solver")
+    assert tuple(action.choices) == banded.METHODS
