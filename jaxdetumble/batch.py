@@ -878,11 +878,13 @@ class BatchSolver:
 
 
 def progress_bar(total, enabled):
+    """A progress bar over ``total`` problems (tqdm's; a plain counter on stderr where tqdm is
+    not installed), or None where not ``enabled``."""
     if not enabled:
         return None
     try:
         from tqdm.auto import tqdm
-    except ImportError:  # the GPU image has no tqdm: a plain stderr counter instead
+    except ImportError:  # e.g. the GPU image, installed without dependencies: a plain counter
         return _PlainProgress(total)
     return tqdm(total=total, unit="problem", dynamic_ncols=True)
 

@@ -536,3 +536,27 @@ def test_costs_match_ipopt(scenario, batched):
         assert r.success, f"IPOPT failed on sample {i}: {r.return_status}"
         assert abs(batched.cost[i] - r.cost) <= 1e-6 * abs(r.cost), (
             f"sample {i}: jaxdetumble {batched.cost[i]!r} vs IPOPT {r.cost!r}")
+
+
+def test_progress_bar_is_tqdm_with_a_plain_fallback(monkeypatch, capsys):
+    """The command line's progress bar is tqdm's (a runtime dependency); without tqdm a plain
+    counter on stderr counts the same updates; disabled, none."""
+    import sys
+
+    import tqdm
+
+    from jaxdetumble.batch import progress_bar
+
+    assert progress_bar(10, False) is None
+    bar = progress_bar(10, True)
+    assert isinstance(bar, tqdm.tqdm)
+    bar.update(3), bar.update(7)
+    assert bar.n == 10
+    bar.close()
+    capsys.readouterr()
+    monkeypatch.setitem(sys.modules, "tqdm.auto", None)  # import tqdm.auto now raises ImportError
+    plain = progress_bar(4, True)
+    assert not isinstance(plain, tqdm.tqdm)
+    plain.update(1), plain.update(3)
+    plain.close()
+    assert plain.n == 4 and "4/4 problems" in capsys.readouterr().err
