@@ -97,9 +97,10 @@ inline __attribute__((always_inline)) void SubtractGram(const T* P, T* S, int64_
   if (i < b) SubtractGramRows<T, kB, 1>(P, S, b, i);
 }
 
-// X <- U^-1 X (X: b x m row-major).
-template <typename T>
-inline __attribute__((always_inline)) void SolveU(const T* U, T* X, int64_t b, int64_t m) {
+// X <- U^-1 X (X: b x m row-major; kM: m where known when compiled, else 0).
+template <typename T, int64_t kM>
+inline __attribute__((always_inline)) void SolveU(const T* U, T* X, int64_t b, int64_t m_) {
+  const int64_t m = kM ? kM : m_;
   for (int64_t i = b - 1; i >= 0; --i) {
     T* Xi = X + i * m;
     for (int64_t j = i + 1; j < b; ++j) {
@@ -235,9 +236,7 @@ bool SolveOne(const Source& src, const T* R, T* X, int64_t n, int64_t b_, int64_
       SubtractGram<T, kB>(Pk, Uk, b);
     }
     if (!Cholesky(Uk, b)) return false;
-  }
-  // Forward: y_k = U_k^-T (r_k - P_k^T y_{k-1}), into X.
-  for (int64_t k = 0; k < n; ++k) {
+    // Forward, while U_k and P_k are in cache: y_k = U_k^-T (r_k - P_k^T y_{k-1}), into X.
     T* Xk = X + k * bm;
     const T* Rk = R + k * bm;
     for (int64_t i = 0; i < bm; ++i) Xk[i] = Rk[i];
@@ -264,7 +263,7 @@ bool SolveOne(const Source& src, const T* R, T* X, int64_t n, int64_t b_, int64_
           for (int64_t c = 0; c < m; ++c) Xk[i * m + c] -= f * Xn[j * m + c];
         }
     }
-    SolveU(U + k * bb, Xk, b, m);
+    SolveU<T, kM>(U + k * bb, Xk, b, m);
   }
   return true;
 }
