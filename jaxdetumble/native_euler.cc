@@ -369,11 +369,11 @@ void JacobianNodes(const V* q, const V* I, const V* Iinv, V* f, V* J) {
   MatMul(G, E, GE);
   MatMul(A, GE, AGE);
   // d(Ndot psidot) / d psidot = Ndot + [dN/dalpha psidot, dN/dbeta psidot, 0]
-  const V sav = sa.v, cav = ca.v, sbv = sb.v, cbv = cb.v;
-  const V Nd[9] = {zero, -cav * pd[0], -sav * cbv * pd[0] - cav * sbv * pd[1],
-                   zero, -sav * pd[0], cav * cbv * pd[0] - sav * sbv * pd[1],
+  const V sav = sa.v, cav = ca.v, sbv = sb.v, cbv = cb.v, cacb = at.cacb.v, sacb = at.sacb.v;
+  const V Nd[9] = {zero, -cav * pd[0], -sacb * pd[0] - cav * sbv * pd[1],
+                   zero, -sav * pd[0], cacb * pd[0] - sav * sbv * pd[1],
                    zero, zero, -cbv * pd[1]};
-  const V da[3] = {-cav * pd[1] - sav * cbv * pd[2], -sav * pd[1] + cav * cbv * pd[2], zero};
+  const V da[3] = {-cav * pd[1] - sacb * pd[2], -sav * pd[1] + cacb * pd[2], zero};
   const V db[3] = {-cav * sbv * pd[2], -sav * sbv * pd[2], -cbv * pd[2]};
   V C[9];
   for (int i = 0; i < 3; ++i) {

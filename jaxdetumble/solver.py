@@ -203,7 +203,8 @@ class SolverOptions:
     # curvature is C++ there (dynamics_derivatives; 12.25 against 12.17 ms a problem, session 32).
     sqp_curvature_every: int = 1
     # Where the solver's loop takes the Euler-angle dynamics' derivatives from (the Gauss-Newton
-    # model's Jacobian, both algorithms; the SQP's curvature): "jax" (forward and reverse mode),
+    # model's Jacobian, both algorithms; the SQP's curvature), and the line search's dynamics
+    # values (psiddot in the trial residuals, both algorithms): "jax" (forward and reverse mode),
     # "native" (C++ through XLA's FFI, jaxdetumble/native_euler.cc, on the CPU with the Euler-angle
     # form; JAX elsewhere) or "auto" (the default): "native" on the CPU where it builds (the SQP's
     # curvature JAX's written-out form where sqp_written_out). The same values to rounding; on the
@@ -610,9 +611,10 @@ def init(nlp: NLP, Z0, zT0, opts: SolverOptions) -> SolverState:
 
 
 def native_dynamics(opts: SolverOptions) -> bool:
-    """Whether the solver's loop takes the dynamics' derivatives from the C++ here
-    (``SolverOptions.dynamics_derivatives``): on the CPU where the native code builds, unless
-    ``"jax"``; the transcriptions use it where their attitude form has it (trapezoidal, Euler)."""
+    """Whether the solver's loop takes the dynamics' derivatives, and the line search's dynamics
+    values, from the C++ here (``SolverOptions.dynamics_derivatives``): on the CPU where the native
+    code builds, unless ``"jax"``; the transcriptions use it where their attitude form has it
+    (trapezoidal, Euler)."""
     if opts.dynamics_derivatives == "jax":
         return False
     from jaxdetumble import native
